@@ -1,0 +1,197 @@
+"""One integration driver for every stepper: output sampling, events and failures."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .events import Event, EventRecord
+from .rk import RK4, DormandPrince, StepFailed
+
+__all__ = ["METHODS", "Solution", "solve", "output_grid"]
+
+METHODS = {"rk4": RK4, "dopri5": DormandPrince}
+
+# Interior points of each accepted step where event functions are also checked,
+# so that an excursion that starts and ends within one step is not missed.
+_EVENT_PROBES = (0.25, 0.5, 0.75)
+
+
+@dataclass(frozen=True)
+class Solution:
+    """What :func:`solve` returns.
+
+    Attributes
+    ----------
+    t : ndarray, shape (T,)
+        Output times: the requested grid up to the end (or up to an event).
+    y : ndarray, shape (T, m)
+        States at ``t``; always finite.
+    status : {"ok", "event", "failed"}
+    message : str
+    event : EventRecord or None
+    nfev, nsteps, nrejected : int
+    """
+
+    t: np.ndarray
+    y: np.ndarray
+    status: str
+    message: str
+    event: EventRecord | None
+    nfev: int
+    nsteps: int
+    nrejected: int
+
+
+def output_grid(t_final: float, dt: float) -> np.ndarray:
+    """``0, dt, 2 dt, ...`` up to ``t_final``, with ``t_final`` itself always last."""
+    k = int(np.floor(t_final / dt + 1e-9))
+    t = dt * np.arange(k + 1)
+    if t_final - t[-1] > 1e-9 * dt:
+        t = np.append(t, t_final)
+    else:
+        t[-1] = t_final
+    return t
+
+
+def _make_stepper(method, fun, t0, y0, t_bound, rtol, atol, dt, max_step, adaptive):
+    if method.startswith("scipy:"):
+        import scipy.integrate
+
+        name = method.split(":", 1)[1]
+        cls = getattr(scipy.integrate, name, None)
+        if not (isinstance(cls, type) and issubclass(cls, scipy.integrate.OdeSolver)):
+            raise ValueError(f"unknown scipy method {name!r}; use RK45, RK23, DOP853, "
+                             "Radau, BDF or LSODA")
+        return cls(fun, t0, y0, t_bound, rtol=rtol, atol=atol, max_step=max_step)
+    cls = METHODS.get(method)
+    if cls is None:
+        raise ValueError(f"unknown method {method!r}; use one of {sorted(METHODS)} "
+                         "or 'scipy:<name>'")
+    return cls(fun, t0, y0, t_bound, rtol=rtol, atol=atol, dt=dt, max_step=max_step,
+               adaptive=adaptive)
+
+
+def solve(fun: Callable, t_eval: np.ndarray, y0: np.ndarray, method: str = "dopri5", *,
+          rtol: float = 1e-8, atol: float = 1e-8, dt: float | None = None,
+          adaptive: bool | None = None, events: Sequence[Event] = (),
+          max_steps: int = 10_000_000, max_step: float = np.inf,
+          progress: Callable[[float], None] | None = None) -> Solution:
+    """Integrate ``dy/dt = fun(t, y)`` from ``t_eval[0]`` and sample it on ``t_eval``.
+
+    Parameters
+    ----------
+    fun
+        Right-hand side, ``(t, y) -> dy/dt`` with ``y`` of shape ``(m,)``.
+    t_eval
+        Increasing output times, shape ``(T,)``; the run spans ``t_eval[0]..t_eval[-1]``.
+    y0
+        Initial state, shape ``(m,)``.
+    method
+        ``"rk4"`` (fixed step ``dt``), ``"dopri5"`` (adaptive unless ``adaptive=False``),
+        or ``"scipy:<OdeSolver>"``, e.g. ``"scipy:DOP853"``.
+    rtol, atol
+        Error tolerances of adaptive methods.
+    dt
+        Step of fixed-step methods; first-step guess of adaptive ones.
+    events
+        Terminal events; the first crossing is located by Brent's method on the
+        step's dense output and ends the run.
+    max_steps
+        Give up (status ``"failed"``) after this many accepted steps.
+    progress
+        Called with the current time after every accepted step.
+
+    Returns
+    -------
+    Solution
+        Samples on ``t_eval`` up to the end or strictly before the event time.
+        A step that produces a non-finite state ends the run with status
+        ``"failed"``; no non-finite value is ever stored.
+    """
+    t_eval = np.asarray(t_eval, dtype=float)
+    y0 = np.asarray(y0, dtype=float)
+    t0, t_end = float(t_eval[0]), float(t_eval[-1])
+    out_y = np.empty((t_eval.size, y0.size))
+    out_y[0] = y0
+    n_out = 1
+    g_prev = [ev.g(t0, y0) for ev in events]
+    status, message, record = "ok", "", None
+    stepper = _make_stepper(method, fun, t0, y0, t_end, rtol, atol, dt, max_step, adaptive)
+    nsteps = 0
+    while stepper.t < t_end:
+        if nsteps >= max_steps:
+            status = "failed"
+            message = f"gave up after {max_steps} steps at t={stepper.t:.6g} s"
+            break
+        t_before = stepper.t
+        try:
+            with np.errstate(all="ignore"):
+                msg = stepper.step()
+        except StepFailed as exc:
+            status, message = "failed", str(exc)
+            break
+        nsteps += 1
+        if msg is not None or getattr(stepper, "status", "running") == "failed":
+            status = "failed"
+            message = f"scipy solver failed at t={t_before:.9g} s: {msg}"
+            break
+        if not np.isfinite(stepper.y).all():
+            status = "failed"
+            message = f"non-finite state in the step from t={t_before:.9g} s"
+            break
+        dense = stepper.dense_output() if events or n_out < t_eval.size else None
+        t_stop, y_stop = stepper.t, stepper.y
+        for k, ev in enumerate(events):
+            hit = _locate(ev, dense, t_before, stepper.t, stepper.y, g_prev[k])
+            if hit is not None and (record is None or hit[0] < record.t):
+                record = EventRecord(ev.name, hit[0], hit[1], ev.describe(hit[0], hit[1]))
+        if record is not None:
+            t_stop, y_stop = record.t, record.y
+            status, message = "event", record.message
+        # Grid points in (t_before, t_stop]; before an event, only those strictly earlier.
+        while n_out < t_eval.size and (
+            t_eval[n_out] < t_stop or (record is None and t_eval[n_out] == t_stop)
+        ):
+            tk = t_eval[n_out]
+            out_y[n_out] = y_stop if tk == stepper.t else dense(tk)
+            n_out += 1
+        if record is not None:
+            break
+        g_prev = [ev.g(stepper.t, stepper.y) for ev in events]
+        if progress is not None:
+            progress(stepper.t)
+    if status == "ok" and n_out < t_eval.size:  # pragma: no cover - defensive
+        status, message = "failed", "integration ended before the last output time"
+    ys = out_y[:n_out]
+    bad = ~np.isfinite(ys).all(axis=1)
+    if bad.any():  # dense output overshoot can only come from a broken stepper
+        n_out = int(np.argmax(bad))
+        ys = out_y[:n_out]
+        status, message = "failed", message or "non-finite interpolated state"
+    return Solution(t_eval[:n_out].copy(), ys.copy(), status, message, record,
+                    int(stepper.nfev), nsteps, int(getattr(stepper, "nrejected", 0)))
+
+
+def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
+    """First crossing of ``ev.g`` in ``(t0, t1]``, as ``(t, y)``, or ``None``."""
+    h = t1 - t0
+    probes = [t0 + th * h for th in _EVENT_PROBES]
+    values = [ev.g(t, dense(t)) for t in probes] + [ev.g(t1, y1)]
+    times = probes + [t1]
+    ta, ga = t0, g0
+    for tb, gb in zip(times, values, strict=True):
+        if gb <= 0.0:
+            if gb == 0.0 and tb == t1:
+                return tb, y1
+            def g_of(t):
+                return ev.g(t, dense(t))
+
+            root = brentq(g_of, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps,
+                          maxiter=200) if ga > 0 else ta
+            return root, dense(root)
+        ta, ga = tb, gb
+    return None

@@ -1,0 +1,131 @@
+"""Metrics of a run, and the claims C1-C5 of Theorem 1 (EQUATIONS.md §9), with numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["compute_metrics", "formation_error_series", "velocity_disagreement_series"]
+
+
+def formation_error_series(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``max_{i,j} | ||x_i - x_j|| - h_ij |`` per sample; ``x`` is ``(T, n, d)`` -> ``(T,)``."""
+    diff = x[:, :, None, :] - x[:, None, :, :]
+    return np.abs(np.sqrt(np.einsum("...k,...k->...", diff, diff)) - h).max(axis=(1, 2))
+
+
+def velocity_disagreement_series(v: np.ndarray) -> np.ndarray:
+    """``max_i ||v_i - mean_j v_j||`` per sample; ``v`` is ``(T, n, d)`` -> ``(T,)``."""
+    return np.linalg.norm(v - v.mean(axis=1, keepdims=True), axis=-1).max(axis=1)
+
+
+def _min_pair_distance(x: np.ndarray) -> float | None:
+    n = x.shape[-2]
+    if n < 2:
+        return None
+    i, j = np.triu_indices(n, 1)
+    return float(np.linalg.norm(x[..., i, :] - x[..., j, :], axis=-1).min())
+
+
+def _claim(holds: bool, value, note: str, tested: bool = True) -> dict:
+    val = None if value is None else float(value)
+    return {"holds": bool(holds), "value": val, "note": note, "tested": bool(tested)}
+
+
+def compute_metrics(scenario, t: np.ndarray, x: np.ndarray, v: np.ndarray, u: np.ndarray,
+                    lyapunov: np.ndarray, status: str, event=None) -> dict:
+    """All metrics of one run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    t : ndarray, shape (T,)
+    x, v, u : ndarray, shape (T, n, d)
+        Stored samples (all finite).
+    lyapunov : ndarray, shape (T,)
+        ``V`` of eq. (17) at the samples.
+    status : str
+        ``"ok"``, ``"collision"`` or ``"diverged"``.
+    event : EventInfo or None
+        Where the run stopped; its state counts for distances and clearances.
+
+    Returns
+    -------
+    dict
+        The keys listed in the core issue (``formation_error``, ...,
+        ``claims``) plus ``t_final``. Values are floats, lists, ``None`` (not
+        applicable, e.g. never converged) or, for ``claims``, dicts.
+    """
+    h = scenario.formation.distances
+    ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
+    ef = formation_error_series(x, h)
+    ev = velocity_disagreement_series(v)
+    ok = (ef < ftol) & (ev < vtol)
+    conv = None
+    if status == "ok" and ok[-1]:
+        bad = np.flatnonzero(~ok)
+        conv = float(t[0] if bad.size == 0 else t[bad[-1] + 1])
+    x_all = x if event is None else np.concatenate([x, event.x[None]], axis=0)
+
+    clear = [float(ob.clearance(x_all).min()) for ob in scenario.obstacles]
+    if event is not None and event.obstacle is not None:
+        clear[event.obstacle] = 0.0  # the located contact, δ = r up to root-finding error
+    inside_zone = np.zeros(x.shape[0], dtype=bool)
+    for ob in scenario.obstacles:
+        inside_zone |= (ob.clearance(x) + ob.radius <= ob.detection_radius).any(axis=1)
+
+    effort = float(np.trapezoid((u * u).sum(axis=(1, 2)), t)) if t.size > 1 else 0.0
+    dv = np.diff(lyapunov)
+    max_inc = float(dv.max()) if dv.size else 0.0
+    metrics = {
+        "formation_error": float(ef[-1]),
+        "velocity_disagreement": float(ev[-1]),
+        "convergence_time": conv,
+        "min_agent_distance": _min_pair_distance(x_all),
+        "min_obstacle_clearance": clear,
+        "control_effort": effort,
+        "lyapunov_initial": float(lyapunov[0]),
+        "lyapunov_final": float(lyapunov[-1]),
+        "lyapunov_max_increase": max_inc,
+        "max_control": float(np.linalg.norm(u, axis=-1).max()),
+        "t_final": float(t[-1] if event is None else event.t),
+    }
+    metrics["claims"] = _claims(scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc,
+                                status)
+    return metrics
+
+
+def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status) -> dict:
+    ftol, vtol = sc.formation_tolerance, sc.velocity_tolerance
+    ended = "" if status == "ok" else f" (run ended early: {status})"
+    c1 = _claim(status == "ok" and ef[-1] < ftol, ef[-1],
+                f"final max |‖x_i-x_j‖ - h_ij| vs tolerance {ftol:g} m{ended}")
+    c2 = _claim(status == "ok" and ev[-1] < vtol, ev[-1],
+                f"final max ‖v_i - mean v‖ vs tolerance {vtol:g} m/s{ended}")
+    if not sc.obstacles:
+        c3 = _claim(True, None, "no obstacles in this scenario: vacuous", tested=False)
+        c4 = _claim(True, None, "no obstacles in this scenario: vacuous", tested=False)
+    else:
+        mc = min(clear)
+        c3 = _claim(status != "collision" and mc > 0, mc,
+                    "min over t, i, k of δ_ik - r_k (m); > 0 means no agent entered an obstacle")
+        if not inside_zone.any():
+            c4 = _claim(True, None, "untested: no agent ever came within a detection radius, "
+                        "so no obstacle was met", tested=False)
+        elif inside_zone[-1]:
+            c4 = _claim(False, ef[-1], "an agent is still within a detection radius at the end"
+                        f"{ended}")
+        else:
+            k_exit = int(np.flatnonzero(inside_zone)[-1])
+            c4 = _claim(status == "ok" and ef[-1] < ftol, ef[-1],
+                        f"final formation error after the last agent left the detection zones "
+                        f"at t={t[k_exit + 1]:.3f} s, vs tolerance {ftol:g} m{ended}")
+    tol_v = 1e-6 * max(1.0, abs(float(lyap[0])))
+    caveat = ""
+    if sc.reference is not None:
+        caveat = "; the reference term (a departure) adds Σ v_i·u_i^r to dV/dt"
+    elif sc.pairs != "all":
+        caveat = "; with pairs='graph' eq. (17) is not the energy of the formation law"
+    c5 = _claim(max_inc <= tol_v, max_inc,
+                f"max V(t_k+1) - V(t_k) over samples; holds if <= {tol_v:.2g} "
+                f"(1e-6 of max(1, V(0))){caveat}")
+    return {"C1": c1, "C2": c2, "C3": c3, "C4": c4, "C5": c5}

@@ -1,0 +1,51 @@
+"""Base classes for control laws: a protocol is a sum of terms."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+
+class Term(ABC):
+    """One additive part of a control law, ``u_i^term(x, v)``.
+
+    ``__call__`` takes positions and velocities of shape ``(..., n, d)`` and
+    returns the control contribution of the same shape. Terms that derive from
+    a potential also give ``potential(x)`` with shape ``(...)``.
+    """
+
+    name: str
+
+    @abstractmethod
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray: ...
+
+    def potential(self, x: np.ndarray) -> np.ndarray | None:
+        """Scalar potential whose negative gradient this term is, or ``None``."""
+        return None
+
+
+class Protocol(ABC):
+    """A control law ``u = sum of terms``, mapping states to inputs.
+
+    Subclasses set ``terms``, a tuple of :class:`Term`. All methods broadcast
+    over leading batch/time axes: ``x`` and ``v`` have shape ``(..., n, d)``.
+    """
+
+    name: str
+    terms: tuple[Term, ...]
+
+    def control_terms(self, x: np.ndarray, v: np.ndarray) -> dict[str, np.ndarray]:
+        """Each term's contribution, ``{name: (..., n, d)}``."""
+        return {t.name: t(x, v) for t in self.terms}
+
+    def control(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The total input ``u``, shape ``(..., n, d)``."""
+        u = self.terms[0](x, v)
+        for t in self.terms[1:]:
+            u = u + t(x, v)
+        return u
+
+    @abstractmethod
+    def lyapunov(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The protocol's energy/Lyapunov candidate, shape ``(...)``."""

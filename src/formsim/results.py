@@ -1,0 +1,119 @@
+"""Immutable results of single and batched runs."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Result", "BatchResult", "EventInfo"]
+
+
+@dataclass(frozen=True)
+class EventInfo:
+    """The event that ended a run.
+
+    Attributes
+    ----------
+    kind : {"obstacle", "agents", "nonfinite"}
+    t : float
+        Event time in s (for ``"nonfinite"``: the start of the failed step).
+    agents : tuple of int
+        Agents involved (from 0).
+    obstacle : int or None
+        Index into ``scenario.obstacles``.
+    x, v : ndarray, shape (n, d)
+        State at ``t`` (finite).
+    """
+
+    kind: str
+    t: float
+    agents: tuple[int, ...]
+    obstacle: int | None
+    x: np.ndarray
+    v: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    """One simulated run.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    t : ndarray, shape (T,)
+        Output times in s. After an event, the samples strictly before it.
+    x, v, u : ndarray, shape (T, n, d)
+        Positions (m), velocities (m/s) and control inputs (m/s^2).
+    u_terms : Mapping[str, ndarray]
+        Each protocol term's input, ``(T, n, d)``; they sum to ``u``.
+    lyapunov : ndarray, shape (T,)
+        ``V`` of eq. (17).
+    status : {"ok", "collision", "diverged"}
+    message : str
+    metrics : dict
+        See :func:`formsim.metrics.compute_metrics`.
+    event : EventInfo or None
+    stats : dict
+        Solver counters: ``nfev``, ``nsteps``, ``nrejected``, ``method``, ``wall_time``.
+    """
+
+    scenario: object
+    t: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    u_terms: Mapping[str, np.ndarray]
+    lyapunov: np.ndarray
+    status: str
+    message: str
+    metrics: dict
+    event: EventInfo | None = None
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def plot(self, kind: str = "paths", **kwargs):
+        """Draw one of the standard figures; see :mod:`formsim.plotting`."""
+        from . import plotting
+
+        return plotting.plot(self, kind, **kwargs)
+
+    def __repr__(self) -> str:
+        return (f"Result(scenario={getattr(self.scenario, 'name', '?')!r}, "
+                f"status={self.status!r}, t_final={self.metrics.get('t_final')}, "
+                f"samples={self.t.size})")
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """Many runs of one scenario from different initial states.
+
+    Attributes
+    ----------
+    x_final, v_final : ndarray, shape (B, n, d)
+        State at each run's end (its event, if it had one).
+    t_final : ndarray, shape (B,)
+    status : ndarray of str, shape (B,)
+    messages : tuple of str
+    metrics : dict
+        The keys of :attr:`Result.metrics` as arrays with leading axis ``B``.
+        ``None`` in a single run (never converged, not applicable) is NaN here.
+        ``claims`` maps ``"C1"``.. to ``{"holds": (B,) bool, "value": (B,) float}``.
+    trajectories : tuple of Result or None
+        Full results, kept only with ``store="trajectory"`` (subsampled by ``every``).
+    """
+
+    x_final: np.ndarray
+    v_final: np.ndarray
+    t_final: np.ndarray
+    status: np.ndarray
+    messages: tuple[str, ...]
+    metrics: dict
+    trajectories: tuple[Result, ...] | None = None
+
+    def __len__(self) -> int:
+        return self.status.shape[0]

@@ -1,0 +1,627 @@
+"""Scenarios: validated, immutable descriptions of one simulation, and their TOML form.
+
+A scenario file is TOML (see ``docs/scenarios.md``). :func:`load_scenario` takes a
+built-in name (``paper-a``, ``paper-b``, ...) or a path, applies dotted-key
+overrides, and returns a :class:`Scenario`. Unknown keys are errors that name the
+nearest valid key; every error names the file, the key path and the fix.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._validate import real_array, real_scalar
+from .errors import FormsimError, ScenarioError
+from .formation import SHAPES, Formation, shape_points
+from .graph import KINDS, Graph
+from .obstacles import Obstacle
+from .potentials import KERNELS
+
+__all__ = ["Scenario", "TimeConfig", "ProtocolConfig", "Reference", "load_scenario",
+           "scenario_from_dict", "builtin_names", "builtin_text"]
+
+METHOD_NAMES = ("rk4", "dopri5")
+
+# The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
+SCHEMA: dict[str, Any] = {
+    "name": None, "description": None,
+    "time": {"t_final": None, "dt": None, "method": None, "rtol": None, "atol": None,
+             "max_steps": None},
+    "agents": {"positions": None, "velocities": None, "count": None, "dim": None,
+               "seed": None},
+    "graph": {"adjacency": None, "edges": None, "kind": None, "weight": None},
+    "formation": {"distances": None, "template": None, "shape": None, "side": None,
+                  "columns": None, "angle": None, "pairs": None},
+    "protocol": {"name": None, "a": None, "beta": None, "gamma": None, "kernel": None},
+    "obstacles": [{"center": None, "radius": None, "detection_radius": None}],
+    "reference": {"velocity": None, "gain": None, "agents": None},
+    "events": {"collision_distance": None},
+    "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
+}
+GENERATOR_KEYS = {"box": None, "around": None, "noise": None, "center": None}
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """``[time]``: horizon, output interval and integrator.
+
+    ``dt`` is the output interval and, for ``rk4``, the step. ``method`` is
+    ``"rk4"``, ``"dopri5"`` or ``"scipy:<name>"``.
+    """
+
+    t_final: float
+    dt: float
+    method: str = "dopri5"
+    rtol: float = 1e-8
+    atol: float = 1e-8
+    max_steps: int = 10_000_000
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """``[protocol]``: the law and its gains (Wang & Li 2020, eq. 16)."""
+
+    name: str = "paper"
+    a: float = 2.5
+    beta: float = 15.0
+    gamma: float = 4.0
+    kernel: Any = "log-inverse-square"
+
+
+@dataclass(frozen=True)
+class Reference:
+    """``[reference]``: the departure term ``u_i^r = -k_r (v_i - v_ref)`` on ``agents``."""
+
+    velocity: np.ndarray
+    gain: float
+    agents: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """One simulation, fully resolved and validated.
+
+    Attributes
+    ----------
+    positions, velocities : ndarray, shape (n, d)
+        Initial state, in m and m/s.
+    graph : Graph
+    formation : Formation
+    pairs : {"all", "graph"}
+        Which pairs the formation law sums over (EQUATIONS.md §5).
+    obstacles : tuple of Obstacle
+    reference : Reference or None
+    collision_distance : float
+        Agents closer than this end the run as a collision; 0 turns the check off.
+    formation_tolerance, velocity_tolerance : float
+        Thresholds of ``convergence_time`` and claims C1, C2.
+    """
+
+    name: str
+    time: TimeConfig
+    positions: np.ndarray
+    velocities: np.ndarray
+    graph: Graph
+    formation: Formation
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    pairs: str = "all"
+    obstacles: tuple[Obstacle, ...] = ()
+    reference: Reference | None = None
+    collision_distance: float = 0.0
+    formation_tolerance: float = 0.05
+    velocity_tolerance: float = 0.05
+    description: str = ""
+
+    @property
+    def n(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.positions.shape[1]
+
+    def replace(self, **changes) -> Scenario:
+        """A copy with fields replaced (``time=...``, ``positions=...``), re-validated."""
+        return scenario_from_dict(_merge(self.to_dict(), _changes_to_dict(changes)))
+
+    def with_time(self, **changes) -> Scenario:
+        """A copy with ``[time]`` fields replaced, e.g. ``with_time(rtol=1e-10)``."""
+        return replace(self, time=_time_from_dict({**self.time.__dict__, **changes}, ""))
+
+    def to_dict(self) -> dict:
+        """The scenario as plain data in the TOML schema, fully resolved."""
+        kernel = self.protocol.kernel
+        if not isinstance(kernel, str):
+            raise FormsimError("protocol.kernel", "a user kernel object cannot be written "
+                               "to TOML; use a named kernel to save the scenario")
+        d: dict[str, Any] = {"name": self.name}
+        if self.description:
+            d["description"] = self.description
+        d["time"] = {k: v for k, v in self.time.__dict__.items()}
+        d["agents"] = {"positions": self.positions.tolist(),
+                       "velocities": self.velocities.tolist()}
+        d["graph"] = {"adjacency": self.graph.adjacency.tolist()}
+        d["formation"] = {"distances": self.formation.distances.tolist(), "pairs": self.pairs}
+        d["protocol"] = dict(self.protocol.__dict__)
+        if self.obstacles:
+            d["obstacles"] = [{"center": o.center.tolist(), "radius": o.radius,
+                               "detection_radius": o.detection_radius} for o in self.obstacles]
+        if self.reference is not None:
+            d["reference"] = {"velocity": self.reference.velocity.tolist(),
+                              "gain": self.reference.gain,
+                              "agents": list(self.reference.agents)}
+        d["events"] = {"collision_distance": self.collision_distance}
+        d["metrics"] = {"formation_tolerance": self.formation_tolerance,
+                        "velocity_tolerance": self.velocity_tolerance}
+        return d
+
+    def to_toml(self) -> str:
+        """TOML text that :func:`load_scenario` reads back to an identical scenario."""
+        import tomli_w
+
+        return tomli_w.dumps(self.to_dict())
+
+
+# -- loading ---------------------------------------------------------------
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with formsim."""
+    files = resources.files("formsim.scenarios")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_text(name: str) -> str:
+    """The TOML text of a built-in scenario."""
+    if name not in builtin_names():
+        raise ScenarioError("", f"no built-in scenario named {name!r}; "
+                            f"choose one of {builtin_names()} or give a path to a .toml file")
+    return resources.files("formsim.scenarios").joinpath(f"{name}.toml").read_text("utf-8")
+
+
+def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None
+                  ) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path.
+
+    Parameters
+    ----------
+    name_or_path
+        A name from :func:`builtin_names` or a path to a ``.toml`` file.
+    overrides
+        Dotted keys to values, applied before validation, e.g.
+        ``{"time.rtol": 1e-10, "protocol.a": 1.0, "obstacles[0].radius": 2.0}``.
+
+    Raises
+    ------
+    ScenarioError
+        For a missing or unreadable file, invalid TOML, an unknown key, or an
+        invalid value; the message names the file and the key path.
+    """
+    text, source = _read(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("", f"not valid TOML ({exc}); check the syntax", source) from None
+    if not data:
+        raise ScenarioError("", "the file is empty; start from `formsim show paper-b`", source)
+    try:
+        for key, value in (overrides or {}).items():
+            _set_dotted(data, key, value)
+        return scenario_from_dict(data)
+    except ScenarioError as exc:
+        raise ScenarioError(exc.field, exc.reason, source) from None
+    except FormsimError as exc:
+        raise ScenarioError(exc.field, exc.reason, source) from None
+
+
+def _read(name_or_path) -> tuple[str, str]:
+    s = str(name_or_path)
+    if isinstance(name_or_path, str) and "/" not in s and not s.endswith(".toml"):
+        if s in builtin_names():
+            return builtin_text(s), f"{s} (built-in)"
+        raise ScenarioError("", f"no built-in scenario named {s!r} and no such file; "
+                            f"choose one of {builtin_names()} or give a path to a .toml file")
+    path = Path(s)
+    if path.is_dir():
+        raise ScenarioError("", "is a directory; give the path of a .toml scenario file", s)
+    if not path.exists():
+        raise ScenarioError("", "no such file; check the path, or run `formsim list` for "
+                            "the built-in names", s)
+    try:
+        return path.read_text("utf-8"), path.name
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError("", f"cannot read the file ({exc.__class__.__name__}); "
+                            "give a UTF-8 TOML file", s) from None
+
+
+def _unknown(key: str, valid, where: str) -> ScenarioError:
+    near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+    hint = f"did you mean '{near[0]}'?" if near else f"valid keys: {', '.join(sorted(valid))}"
+    return ScenarioError(f"{where}{key}" if where else key, f"unknown key; {hint}")
+
+
+def _check_keys(data: dict, schema: dict, where: str = "") -> None:
+    for key, value in data.items():
+        if key not in schema:
+            raise _unknown(key, schema, where)
+        sub = schema[key]
+        path = f"{where}{key}"
+        if isinstance(sub, dict):
+            if not isinstance(value, dict):
+                raise ScenarioError(path, f"must be a table ([{path}]), got {type(value).__name__}")
+            _check_keys(value, sub, path + ".")
+        elif isinstance(sub, list):
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise ScenarioError(path, f"must be an array of tables ([[{path}]])")
+            for i, item in enumerate(value):
+                _check_keys(item, sub[0], f"{path}[{i}].")
+
+
+def _set_dotted(data: dict, key: str, value) -> None:
+    """Set ``data[a][b][i]...`` from ``"a.b[i]..."`` (or ``a.b.i``), checking the schema."""
+    parts: list[str | int] = []
+    for piece in key.replace("]", "").replace("[", ".").split("."):
+        if piece == "":
+            raise ScenarioError(key, "malformed key; write it as section.key, e.g. time.rtol")
+        parts.append(int(piece) if piece.isdigit() else piece)
+    node: Any = data
+    schema: Any = SCHEMA
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        where = ".".join(str(p) for p in parts[:i])
+        if isinstance(part, int):
+            if not isinstance(node, list) or not isinstance(schema, list):
+                raise ScenarioError(key, f"'{where}' is not an array of tables")
+            if part >= len(node):
+                raise ScenarioError(key, f"index {part} is out of range: '{where}' has "
+                                    f"{len(node)} entries")
+            schema = schema[0]
+            if last:
+                node[part] = value
+            else:
+                node = node[part]
+            continue
+        if not isinstance(schema, dict) or part not in schema:
+            raise _unknown(part, schema if isinstance(schema, dict) else {},
+                           (where + ".") if where else "")
+        schema = schema[part]
+        if last:
+            node[part] = value
+        else:
+            if part not in node:
+                node[part] = [] if isinstance(schema, list) else {}
+            node = node[part]
+
+
+def _require(d: dict, key: str, where: str):
+    if key not in d:
+        raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
+    return d[key]
+
+
+def _number(d: dict, key: str, where: str, default=None, *, positive=False,
+            nonnegative=False) -> float:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}", "missing required key")
+        return default
+    return real_scalar(f"{where}.{key}", d[key], positive=positive, nonnegative=nonnegative)
+
+
+def _integer(d: dict, key: str, where: str, default: int | None = None, minimum: int = 0) -> int:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}", "missing required key")
+        return default
+    val = d[key]
+    if isinstance(val, bool) or not isinstance(val, int):
+        raise ScenarioError(f"{where}.{key}", f"expected an integer, got {val!r}")
+    if val < minimum:
+        raise ScenarioError(f"{where}.{key}", f"({val}) must be >= {minimum}")
+    return val
+
+
+def _string(d: dict, key: str, where: str, default: str | None = None,
+            choices=None) -> str:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
+        return default
+    val = d[key]
+    if not isinstance(val, str):
+        raise ScenarioError(f"{where}.{key}" if where else key,
+                            f"expected a string, got {val!r}")
+    if choices is not None and val not in choices:
+        near = difflib.get_close_matches(val, list(choices), n=1, cutoff=0.5)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        raise ScenarioError(f"{where}.{key}", f"unknown value {val!r}; {hint}"
+                            f"choose one of {', '.join(choices)}")
+    return val
+
+
+def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:
+    w = where or "time"
+    t_final = _number(t, "t_final", w, positive=True)
+    dt = _number(t, "dt", w, positive=True)
+    if dt > t_final:
+        raise ScenarioError(f"{w}.dt", f"({dt:g}) must not exceed t_final ({t_final:g})")
+    method = t.get("method", "dopri5")
+    if not isinstance(method, str) or not (
+        method in METHOD_NAMES or (method.startswith("scipy:") and len(method) > 6)
+    ):
+        raise ScenarioError(f"{w}.method", f"unknown method {method!r}; use 'rk4', 'dopri5' "
+                            "or 'scipy:<name>' such as 'scipy:DOP853'")
+    if method.startswith("scipy:"):
+        import scipy.integrate
+
+        cls = getattr(scipy.integrate, method[6:], None)
+        if not (isinstance(cls, type) and issubclass(cls, scipy.integrate.OdeSolver)):
+            raise ScenarioError(f"{w}.method", f"scipy has no solver {method[6:]!r}; use "
+                                "RK45, RK23, DOP853, Radau, BDF or LSODA")
+    rtol = _number(t, "rtol", w, 1e-8, positive=True)
+    atol = _number(t, "atol", w, 1e-8, positive=True)
+    max_steps = _integer(t, "max_steps", w, 10_000_000, minimum=1)
+    return TimeConfig(t_final, dt, method, rtol, atol, max_steps)
+
+
+def _dims(agents: dict, formation: dict) -> tuple[int, int]:
+    """The agent count and dimension implied by ``[agents]`` (and the formation)."""
+    pos = agents.get("positions")
+    if isinstance(pos, list):
+        arr = real_array("agents.positions", pos, ndim=2)
+        if arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise ScenarioError("agents.positions", "needs at least one agent with coordinates")
+        if "count" in agents and agents["count"] != arr.shape[0]:
+            raise ScenarioError("agents.count", f"({agents['count']}) disagrees with the "
+                                f"{arr.shape[0]} rows of agents.positions; remove one")
+        return arr.shape[0], arr.shape[1]
+    if pos is None and "count" not in agents:
+        raise ScenarioError("agents.positions", "missing required key (or give agents.count "
+                            "and a generator: positions = { box = [[lo...], [hi...]] })")
+    if "count" in agents:
+        n = _integer(agents, "count", "agents", minimum=1)
+    elif "template" in formation:
+        n = len(formation["template"])
+    else:
+        raise ScenarioError("agents.count", "missing required key: a generated start "
+                            "needs the number of agents")
+    dim = _integer(agents, "dim", "agents", 0, minimum=1) if "dim" in agents else 0
+    if not dim:
+        if isinstance(pos, dict) and "box" in pos:
+            box = real_array("agents.positions.box", pos["box"], ndim=2)
+            dim = box.shape[1]
+        elif "template" in formation:
+            dim = real_array("formation.template", formation["template"], ndim=2).shape[1]
+        else:
+            dim = 2
+    return n, dim
+
+
+def _generate(spec, n: int, dim: int, rng: np.random.Generator, formation: Formation,
+              where: str) -> np.ndarray:
+    """Initial positions or velocities: explicit rows, or a seeded generator table."""
+    if isinstance(spec, list):
+        arr = real_array(where, spec, ndim=2)
+        if arr.shape != (n, dim):
+            raise ScenarioError(where, f"must have shape {n} x {dim} ({n} agents in {dim}-D), "
+                                f"got {arr.shape[0]} x {arr.shape[1]}")
+        return arr
+    if not isinstance(spec, dict):
+        raise ScenarioError(where, "must be a list of rows, or a generator table such as "
+                            "{ box = [[lo...], [hi...]] }")
+    for key in spec:
+        if key not in GENERATOR_KEYS:
+            raise _unknown(key, GENERATOR_KEYS, where + ".")
+    if "box" in spec:
+        box = real_array(f"{where}.box", spec["box"], ndim=2)
+        if box.shape != (2, dim):
+            raise ScenarioError(f"{where}.box", f"must be [[lo...], [hi...]] with {dim} "
+                                f"coordinates each, got shape {box.shape}")
+        if (box[1] < box[0]).any():
+            raise ScenarioError(f"{where}.box", "each upper bound must be >= its lower bound")
+        return rng.uniform(box[0], box[1], size=(n, dim))
+    if "around" in spec:
+        if spec["around"] != "formation":
+            raise ScenarioError(f"{where}.around", "the only supported value is 'formation'")
+        noise = _number(spec, "noise", where, 0.0, nonnegative=True)
+        center = real_array(f"{where}.center", spec.get("center", [0.0] * dim), ndim=1)
+        if center.size != dim:
+            raise ScenarioError(f"{where}.center", f"needs {dim} coordinates")
+        return formation.points + center + noise * rng.standard_normal((n, dim))
+    raise ScenarioError(where, "a generator table needs 'box' or 'around'")
+
+
+def _graph_from_dict(g: dict, n: int) -> Graph:
+    given = [k for k in ("adjacency", "edges", "kind") if k in g]
+    if len(given) != 1:
+        raise ScenarioError("graph", "give exactly one of adjacency, edges or kind"
+                            + (f" (got {', '.join(given)})" if given else ""))
+    try:
+        if "adjacency" in g:
+            arr = real_array("graph.adjacency", g["adjacency"], ndim=2)
+            if arr.shape != (n, n):
+                raise ScenarioError("graph.adjacency", f"must be {n} x {n} for {n} agents, "
+                                    f"got {arr.shape[0]} x {arr.shape[1]}")
+            return Graph(arr)
+        if "edges" in g:
+            if not isinstance(g["edges"], list):
+                raise ScenarioError("graph.edges", "must be a list of [from, to(, weight)]")
+            return Graph.from_edges(n, g["edges"])
+        kind = _string(g, "kind", "graph", choices=KINDS)
+        weight = _number(g, "weight", "graph", 1.0, positive=True)
+        return Graph.kind(kind, n, weight=weight)
+    except ScenarioError:
+        raise
+    except FormsimError as exc:
+        raise ScenarioError(exc.field, exc.reason) from None
+
+
+def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
+    given = [k for k in ("distances", "template", "shape") if k in f]
+    if len(given) != 1:
+        raise ScenarioError("formation", "give exactly one of distances, template or shape"
+                            + (f" (got {', '.join(given)})" if given else ""))
+    for key in ("side", "columns", "angle"):
+        if key in f and "shape" not in f:
+            raise ScenarioError(f"formation.{key}", "only applies with formation.shape")
+    if "distances" in f:
+        h = real_array("formation.distances", f["distances"], ndim=2)
+        if h.shape != (n, n):
+            raise ScenarioError("formation.distances", f"must be {n} x {n} for {n} agents, "
+                                f"got {h.shape[0]} x {h.shape[1]}")
+        return Formation(h, dim)
+    if "template" in f:
+        p = real_array("formation.template", f["template"], ndim=2)
+        if p.shape != (n, dim):
+            raise ScenarioError("formation.template", f"must have shape {n} x {dim} "
+                                f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}")
+        return Formation.from_points(p)
+    shape = _string(f, "shape", "formation", choices=SHAPES)
+    side = _number(f, "side", "formation", 1.0, positive=True)
+    columns = _integer(f, "columns", "formation", minimum=1) if "columns" in f else None
+    angle = _number(f, "angle", "formation", 90.0, positive=True)
+    pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
+    if pts.shape[1] > dim:
+        raise ScenarioError("formation.shape", f"a {shape} needs {pts.shape[1]}-D agents, "
+                            f"but agents live in {dim}-D")
+    return Formation.from_points(np.pad(pts, ((0, 0), (0, dim - pts.shape[1]))),
+                                 field="formation.shape")
+
+
+def _protocol_from_dict(p: dict) -> ProtocolConfig:
+    name = _string(p, "name", "protocol", "paper", choices=("paper",))
+    a = _number(p, "a", "protocol", 2.5, nonnegative=True)
+    beta = _number(p, "beta", "protocol", 15.0, nonnegative=True)
+    gamma = _number(p, "gamma", "protocol", 4.0, nonnegative=True)
+    kernel = p.get("kernel", "log-inverse-square")
+    if isinstance(kernel, str):
+        kernel = _string(p, "kernel", "protocol", choices=tuple(KERNELS))
+    return ProtocolConfig(name, a, beta, gamma, kernel)
+
+
+def scenario_from_dict(data: dict) -> Scenario:
+    """Validate plain data in the TOML schema and build a :class:`Scenario`.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key path of the first problem found.
+    """
+    if not isinstance(data, dict):
+        raise ScenarioError("", "a scenario must be a table of sections")
+    data = copy.deepcopy(data)
+    _check_keys(data, SCHEMA)
+    name = _string(data, "name", "")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise ScenarioError("description", "expected a string")
+    time = _time_from_dict(_require(data, "time", ""))
+    agents = _require(data, "agents", "")
+    fsec = _require(data, "formation", "")
+    n, dim = _dims(agents, fsec)
+    formation = _formation_from_dict(fsec, n, dim)
+    seed = _integer(agents, "seed", "agents", 0)
+    rng = np.random.default_rng(seed)
+    positions = _generate(_require(agents, "positions", "agents"), n, dim, rng, formation,
+                          "agents.positions")
+    vel_spec = agents.get("velocities", [[0.0] * dim for _ in range(n)])
+    velocities = _generate(vel_spec, n, dim, rng, formation, "agents.velocities")
+    graph = _graph_from_dict(_require(data, "graph", ""), n)
+    pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
+    protocol = _protocol_from_dict(data.get("protocol", {}))
+    obstacles = []
+    for k, ob in enumerate(data.get("obstacles", [])):
+        where = f"obstacles[{k}]"
+        for key in ("center", "radius", "detection_radius"):
+            _require(ob, key, where)
+        obstacle = Obstacle(ob["center"], ob["radius"], ob["detection_radius"], field=where)
+        if obstacle.dim != dim:
+            raise ScenarioError(f"{where}.center", f"has {obstacle.dim} coordinates but "
+                                f"agents live in {dim}-D")
+        obstacles.append(obstacle)
+    reference = None
+    if "reference" in data:
+        rsec = data["reference"]
+        vel = real_array("reference.velocity", _require(rsec, "velocity", "reference"), ndim=1)
+        if vel.size != dim:
+            raise ScenarioError("reference.velocity", f"needs {dim} components for {dim}-D "
+                                f"agents, got {vel.size}")
+        gain = _number(rsec, "gain", "reference", 1.0, nonnegative=True)
+        who = rsec.get("agents", "all")
+        if who == "all":
+            who = list(range(n))
+        if not isinstance(who, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) for i in who
+        ):
+            raise ScenarioError("reference.agents", "must be \"all\" or a list of agent "
+                                "indices (from 0)")
+        for i in who:
+            if not 0 <= i < n:
+                raise ScenarioError("reference.agents", f"agent {i} is out of range 0..{n - 1}")
+        vel.setflags(write=False)
+        reference = Reference(vel, gain, tuple(sorted(set(who))))
+    collision_distance = _number(data.get("events", {}), "collision_distance", "events", 0.0,
+                                 nonnegative=True)
+    msec = data.get("metrics", {})
+    ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
+    vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
+    _check_start(positions, obstacles, collision_distance)
+    positions.setflags(write=False)
+    velocities.setflags(write=False)
+    return Scenario(name=name, time=time, positions=positions, velocities=velocities,
+                    graph=graph, formation=formation, protocol=protocol, pairs=pairs,
+                    obstacles=tuple(obstacles), reference=reference,
+                    collision_distance=collision_distance, formation_tolerance=ftol,
+                    velocity_tolerance=vtol, description=description)
+
+
+def _check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
+    for k, ob in enumerate(obstacles):
+        clear = ob.clearance(x)
+        i = int(np.argmin(clear))
+        if clear[i] <= 0:
+            dist = clear[i] + ob.radius
+            raise ScenarioError(f"agents.positions[{i}]", f"agent {i} starts inside "
+                                f"obstacles[{k}] (distance {dist:.4g} <= radius {ob.radius:g});"
+                                " move it out or shrink the obstacle")
+    if collision_distance > 0 and x.shape[0] > 1:
+        d = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))
+        d[np.diag_indices_from(d)] = np.inf
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        if d[i, j] <= collision_distance:
+            raise ScenarioError("agents.positions", f"agents {min(i, j)} and {max(i, j)} start "
+                                f"{d[i, j]:.4g} apart, within events.collision_distance "
+                                f"({collision_distance:g}); spread them out")
+
+
+def _merge(base: dict, changes: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in changes.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _changes_to_dict(changes: dict) -> dict:
+    out: dict[str, Any] = {}
+    for k, v in changes.items():
+        if k in ("positions", "velocities"):
+            out.setdefault("agents", {})[k] = np.asarray(v).tolist()
+        elif k == "time" and isinstance(v, TimeConfig):
+            out["time"] = dict(v.__dict__)
+        elif k == "obstacles":
+            out["obstacles"] = [{"center": o.center.tolist(), "radius": o.radius,
+                                 "detection_radius": o.detection_radius} for o in v]
+        else:
+            raise FormsimError(k, "replace() takes positions, velocities, time or obstacles; "
+                               "edit to_dict() for other changes")
+    return out

@@ -1,0 +1,279 @@
+"""Run scenarios: build the closed loop, integrate it, and package the result."""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Callable
+
+import numpy as np
+
+from .errors import FormsimError
+from .integrate import Event, solve
+from .integrate.driver import output_grid
+from .metrics import compute_metrics
+from .obstacles import ObstacleField
+from .potentials import get_kernel
+from .protocols import (
+    FormationTerm,
+    ObstacleAvoidanceTerm,
+    PaperProtocol,
+    ReferenceVelocityTerm,
+    VelocityConsensusTerm,
+)
+from .results import BatchResult, EventInfo, Result
+from .scenario import Scenario
+
+__all__ = ["build_protocol", "ClosedLoop", "simulate", "simulate_batch"]
+
+_TIME_OPTIONS = ("t_final", "dt", "method", "rtol", "atol", "max_steps")
+
+
+def build_protocol(scenario: Scenario) -> PaperProtocol:
+    """The scenario's control law, Wang & Li 2020 eq. (16) (plus its reference term)."""
+    p = scenario.protocol
+    a = scenario.graph.adjacency
+    weights = np.ones_like(a) if scenario.pairs == "all" else a
+    formation = FormationTerm(p.a, get_kernel(p.kernel), scenario.formation.distances, weights)
+    velocity = VelocityConsensusTerm(p.beta, a)
+    field = ObstacleField(scenario.obstacles, scenario.dim)
+    obstacle = ObstacleAvoidanceTerm(p.gamma, field)
+    reference = None
+    if scenario.reference is not None:
+        mask = np.zeros(scenario.n, dtype=bool)
+        mask[list(scenario.reference.agents)] = True
+        reference = ReferenceVelocityTerm(scenario.reference.gain, scenario.reference.velocity,
+                                          mask)
+    return PaperProtocol(formation, velocity, obstacle, reference)
+
+
+class ClosedLoop:
+    """The double integrators of eq. (1) under a protocol, as ``dy/dt = f(t, y)``.
+
+    The flat state is ``y = [x.ravel(), v.ravel()]`` with ``x, v`` of shape ``(n, d)``.
+    """
+
+    def __init__(self, scenario: Scenario, protocol=None):
+        self.scenario = scenario
+        self.protocol = protocol if protocol is not None else build_protocol(scenario)
+        self.n, self.d = scenario.n, scenario.dim
+        self._m = self.n * self.d
+        self.field = ObstacleField(scenario.obstacles, scenario.dim)
+
+    def pack(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ravel(x), np.ravel(v)])
+
+    def unpack(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shape = y.shape[:-1] + (self.n, self.d)
+        return y[..., : self._m].reshape(shape), y[..., self._m :].reshape(shape)
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        x, v = self.unpack(y)
+        return np.concatenate([v.ravel(), self.protocol.control(x, v).ravel()])
+
+    # -- events ---------------------------------------------------------------
+    def events(self) -> list[Event]:
+        evs = []
+        f = self.field
+        if len(f):
+            def g_obstacle(t, y):
+                return float(f.clearance(self.unpack(y)[0]).min())
+
+            def describe_obstacle(t, y):
+                i, k = self.obstacle_contact(y)
+                return (f"collision at t={t:.6f} s: agent {i} reached the surface of "
+                        f"obstacles[{k}] (distance to centre = radius {f.radius[k]:g} m)")
+
+            evs.append(Event("obstacle", g_obstacle, describe_obstacle))
+        dmin = self.scenario.collision_distance
+        if dmin > 0 and self.n > 1:
+            iu = np.triu_indices(self.n, 1)
+
+            def g_agents(t, y):
+                x = self.unpack(y)[0]
+                return float(np.linalg.norm(x[iu[0]] - x[iu[1]], axis=-1).min() - dmin)
+
+            def describe_agents(t, y):
+                i, j = self.agent_contact(y)
+                return (f"collision at t={t:.6f} s: agents {i} and {j} came within "
+                        f"collision_distance {dmin:g} m")
+
+            evs.append(Event("agents", g_agents, describe_agents))
+        return evs
+
+    def obstacle_contact(self, y) -> tuple[int, int]:
+        c = self.field.clearance(self.unpack(y)[0])
+        i, k = np.unravel_index(np.argmin(c), c.shape)
+        return int(i), int(k)
+
+    def agent_contact(self, y) -> tuple[int, int]:
+        x = self.unpack(y)[0]
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        d[np.diag_indices_from(d)] = np.inf
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        return int(min(i, j)), int(max(i, j))
+
+    def diagnose(self, y) -> tuple[tuple[int, ...], str]:
+        """Agents whose input is non-finite at ``y`` (or the closest pair), and a sentence."""
+        x, v = self.unpack(y)
+        with np.errstate(all="ignore"):
+            u = self.protocol.control(x, v)
+        bad = tuple(int(i) for i in np.flatnonzero(~np.isfinite(u).all(axis=1)))
+        if bad:
+            return bad, f"non-finite input for agent(s) {list(bad)}"
+        if self.n > 1:
+            i, j = self.agent_contact(y)
+            dist = float(np.linalg.norm(x[i] - x[j]))
+            return (i, j), f"closest agents {i} and {j} are {dist:.3g} m apart"
+        return (), "no agent has a non-finite input at the last finite state"
+
+
+def _time_options(scenario: Scenario, options: dict) -> Scenario:
+    unknown = set(options) - set(_TIME_OPTIONS)
+    if unknown:
+        raise FormsimError(sorted(unknown)[0], f"unknown option; simulate() takes "
+                           f"{', '.join(_TIME_OPTIONS)} (and progress)")
+    return scenario.with_time(**options) if options else scenario
+
+
+def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None,
+             **options) -> Result:
+    """Simulate one scenario.
+
+    Parameters
+    ----------
+    scenario
+        From :func:`formsim.load_scenario` or built directly.
+    progress
+        Called with the simulated time after every accepted step.
+    **options
+        Overrides of the ``[time]`` table: ``t_final``, ``dt``, ``method``,
+        ``rtol``, ``atol``, ``max_steps``.
+
+    Returns
+    -------
+    Result
+        ``t`` ``(T,)``; ``x``, ``v``, ``u`` ``(T, n, d)``; ``u_terms``;
+        ``status`` in ``{"ok", "collision", "diverged"}``; ``message``; ``metrics``.
+        After an event the arrays hold the samples strictly before it and
+        ``result.event`` holds the event state. Nothing stored is NaN or inf.
+    """
+    scenario = _time_options(scenario, options)
+    tc = scenario.time
+    loop = ClosedLoop(scenario)
+    t_eval = output_grid(tc.t_final, tc.dt)
+    y0 = loop.pack(scenario.positions, scenario.velocities)
+    start = _time.perf_counter()
+    sol = solve(loop, t_eval, y0, tc.method, rtol=tc.rtol, atol=tc.atol, dt=tc.dt,
+                events=loop.events(), max_steps=tc.max_steps, progress=progress)
+    wall = _time.perf_counter() - start
+    x, v = loop.unpack(sol.y)
+    event, status, message = None, "ok", "reached t_final"
+    if sol.status == "event":
+        rec = sol.event
+        xe, ve = loop.unpack(rec.y)
+        if rec.name == "obstacle":
+            i, k = loop.obstacle_contact(rec.y)
+            event = EventInfo("obstacle", rec.t, (i,), k, xe, ve)
+        else:
+            i, j = loop.agent_contact(rec.y)
+            event = EventInfo("agents", rec.t, (i, j), None, xe, ve)
+        status, message = "collision", rec.message
+    elif sol.status == "failed":
+        t_last = float(sol.t[-1])
+        agents, why = loop.diagnose(sol.y[-1])
+        # The last stored sample is the last finite state on the output grid.
+        event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
+        status = "diverged"
+        message = f"diverged after t={t_last:.6f} s: {sol.message}; {why}"
+    protocol = loop.protocol
+    u_terms = protocol.control_terms(x, v)
+    u = sum(u_terms.values())
+    lyap = protocol.lyapunov(x, v)
+    for arr in (u, lyap, *u_terms.values()):
+        if not np.isfinite(arr).all():  # pragma: no cover - guarded by the events
+            raise FloatingPointError("non-finite control in a stored sample; please report")
+    metrics = compute_metrics(scenario, sol.t, x, v, u, lyap, status, event)
+    stats = {"method": tc.method, "nfev": sol.nfev, "nsteps": sol.nsteps,
+             "nrejected": sol.nrejected, "wall_time": wall}
+    return Result(scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event,
+                  stats)
+
+
+def simulate_batch(scenario: Scenario, x0, v0, *, store: str = "final", every: int = 1,
+                   **options) -> BatchResult:
+    """Simulate one scenario from ``B`` initial states.
+
+    Parameters
+    ----------
+    scenario
+    x0, v0 : array_like, shape (B, n, d)
+        Initial positions and velocities.
+    store : {"final", "trajectory"}
+        Keep only final states and metrics (default), or full results too.
+    every : int
+        With ``store="trajectory"``, keep every ``every``-th sample.
+    **options
+        As for :func:`simulate`.
+
+    Returns
+    -------
+    BatchResult
+        Equal, run by run, to looped :func:`simulate` calls.
+    """
+    from ._validate import real_array
+
+    x0 = real_array("x0", x0, ndim=3)
+    v0 = real_array("v0", v0, ndim=3)
+    shape = (scenario.n, scenario.dim)
+    if x0.shape[1:] != shape or v0.shape != x0.shape:
+        raise FormsimError("x0", f"x0 and v0 must both have shape (B, {shape[0]}, {shape[1]}); "
+                           f"got {x0.shape} and {v0.shape}")
+    if store not in ("final", "trajectory"):
+        raise FormsimError("store", f"({store!r}) must be 'final' or 'trajectory'")
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise FormsimError("every", f"({every!r}) must be a positive integer")
+    scenario = _time_options(scenario, options)
+    results = []
+    for b in range(x0.shape[0]):
+        sc = scenario.replace(positions=x0[b], velocities=v0[b])
+        results.append(simulate(sc))
+    return _collect(results, store, every)
+
+
+def _collect(results: list[Result], store: str, every: int) -> BatchResult:
+    def final(r, name):
+        if r.event is not None:
+            return getattr(r.event, name)
+        return getattr(r, name)[-1]
+
+    x_final = np.array([final(r, "x") for r in results])
+    v_final = np.array([final(r, "v") for r in results])
+    t_final = np.array([r.metrics["t_final"] for r in results])
+    status = np.array([r.status for r in results])
+    metrics: dict = {}
+    for key in results[0].metrics:
+        if key == "claims":
+            metrics["claims"] = {
+                c: {"holds": np.array([r.metrics["claims"][c]["holds"] for r in results]),
+                    "value": np.array([np.nan if r.metrics["claims"][c]["value"] is None
+                                       else r.metrics["claims"][c]["value"]
+                                       for r in results])}
+                for c in results[0].metrics["claims"]}
+        else:
+            metrics[key] = np.array([np.nan if r.metrics[key] is None else r.metrics[key]
+                                     for r in results], dtype=float)
+    trajectories = None
+    if store == "trajectory":
+        trajectories = tuple(_subsample(r, every) for r in results)
+    return BatchResult(x_final, v_final, t_final, status, tuple(r.message for r in results),
+                       metrics, trajectories)
+
+
+def _subsample(r: Result, every: int) -> Result:
+    if every == 1:
+        return r
+    from dataclasses import replace
+
+    sl = slice(None, None, every)
+    return replace(r, t=r.t[sl], x=r.x[sl], v=r.v[sl], u=r.u[sl],
+                   u_terms={k: a[sl] for k, a in r.u_terms.items()}, lyapunov=r.lyapunov[sl])
