@@ -17,10 +17,22 @@ from .simulate import build_protocol, simulate, simulate_batch
 __version__ = "0.1.0"
 
 __all__ = [
-    "FormsimError", "FormsimWarning", "ScenarioError",
-    "Graph", "Formation", "Obstacle",
-    "LogInverseSquare", "LogInverse", "UserKernel", "PaperProtocol",
-    "Scenario", "load_scenario", "builtin_names",
-    "simulate", "simulate_batch", "build_protocol",
-    "Result", "BatchResult",
+    "FormsimError",
+    "FormsimWarning",
+    "ScenarioError",
+    "Graph",
+    "Formation",
+    "Obstacle",
+    "LogInverseSquare",
+    "LogInverse",
+    "UserKernel",
+    "PaperProtocol",
+    "Scenario",
+    "load_scenario",
+    "builtin_names",
+    "simulate",
+    "simulate_batch",
+    "build_protocol",
+    "Result",
+    "BatchResult",
 ]

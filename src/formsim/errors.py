@@ -24,7 +24,8 @@ class FormsimError(ValueError):
     def __init__(self, field: str, message: str):
         self.field = field
         self.reason = message
-        super().__init__(f"{field}: {message}" if field else message)
+        sep = " " if message.startswith("(") else ": "
+        super().__init__(f"{field}{sep}{message}" if field else message)
 
     def with_prefix(self, prefix: str) -> FormsimError:
         """Return a copy whose field path starts with ``prefix``."""

@@ -38,8 +38,9 @@ class Formation:
 
     __slots__ = ("distances", "dim", "_points")
 
-    def __init__(self, distances, dim: int, *, field: str = "formation.distances",
-                 rel_tol: float = 1e-8):
+    def __init__(
+        self, distances, dim: int, *, field: str = "formation.distances", rel_tol: float = 1e-8
+    ):
         h = square_matrix(field, distances)
         n = h.shape[0]
         if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1:
@@ -52,8 +53,9 @@ class Formation:
         if len(asym):
             i, j = asym[0]
             raise FormsimError(
-                field, f"entries [{i}][{j}] ({h[i, j]:g}) and [{j}][{i}] ({h[j, i]:g}) differ; "
-                "h must be symmetric"
+                field,
+                f"entries [{i}][{j}] ({h[i, j]:g}) and [{j}][{i}] ({h[j, i]:g}) differ; "
+                "h must be symmetric",
             )
         off = ~np.eye(n, dtype=bool)
         bad = np.argwhere(off & (h <= 0))
@@ -85,8 +87,16 @@ class Formation:
         return cls(h, p.shape[1], field=field)
 
     @classmethod
-    def shape(cls, name: str, n: int, *, dim: int = 2, side: float = 1.0,
-              columns: int | None = None, angle: float = 90.0) -> Formation:
+    def shape(
+        cls,
+        name: str,
+        n: int,
+        *,
+        dim: int = 2,
+        side: float = 1.0,
+        columns: int | None = None,
+        angle: float = 90.0,
+    ) -> Formation:
         """A named shape, scaled so that neighbouring agents are ``side`` apart.
 
         ``polygon`` (regular n-gon), ``line``, ``grid`` (``columns`` per row,
@@ -118,8 +128,11 @@ class Formation:
         return np.abs(dist - self.distances).max(axis=(-1, -2))
 
     def __eq__(self, other) -> bool:
-        return (isinstance(other, Formation) and self.dim == other.dim
-                and np.array_equal(self.distances, other.distances))
+        return (
+            isinstance(other, Formation)
+            and self.dim == other.dim
+            and np.array_equal(self.distances, other.distances)
+        )
 
     __hash__ = None
 
@@ -140,16 +153,25 @@ def _embed(h: np.ndarray, dim: int, rel_tol: float, field: str) -> np.ndarray:
     tol = rel_tol * scale
     if w[-1] < -tol:
         tri = _triangle_violation(h)
-        why = (f"entries break the triangle inequality: h[{tri[0]}][{tri[2]}] > "
-               f"h[{tri[0]}][{tri[1]}] + h[{tri[1]}][{tri[2]}]") if tri else (
-            f"its Gram matrix has a negative eigenvalue ({w[-1]:.3g})")
-        raise FormsimError(field, f"no point set realises these distances: {why}; "
-                           "fix the entries or give formation.template points instead")
+        why = (
+            (
+                f"entries break the triangle inequality: h[{tri[0]}][{tri[2]}] > "
+                f"h[{tri[0]}][{tri[1]}] + h[{tri[1]}][{tri[2]}]"
+            )
+            if tri
+            else (f"its Gram matrix has a negative eigenvalue ({w[-1]:.3g})")
+        )
+        raise FormsimError(
+            field,
+            f"no point set realises these distances: {why}; "
+            "fix the entries or give formation.template points instead",
+        )
     rank = int((w > tol).sum())
     if rank > dim:
         raise FormsimError(
-            field, f"these distances need {rank} dimensions but agents live in {dim}-D "
-            f"(Gram eigenvalue {w[dim]:.3g} > 0); give distances realisable in {dim}-D"
+            field,
+            f"these distances need {rank} dimensions but agents live in {dim}-D "
+            f"(Gram eigenvalue {w[dim]:.3g} > 0); give distances realisable in {dim}-D",
         )
     pts = q[:, :dim] * np.sqrt(np.clip(w[:dim], 0.0, None))
     return pts
@@ -165,8 +187,9 @@ def _triangle_violation(h: np.ndarray):
     return None
 
 
-def shape_points(name: str, n: int, *, side: float = 1.0, columns: int | None = None,
-                 angle: float = 90.0) -> np.ndarray:
+def shape_points(
+    name: str, n: int, *, side: float = 1.0, columns: int | None = None, angle: float = 90.0
+) -> np.ndarray:
     """Template points of a named shape (see :meth:`Formation.shape`)."""
     field = "formation.shape"
     if name not in SHAPES:

@@ -89,9 +89,7 @@ class Graph:
                 if isinstance(node, bool) or not isinstance(node, int | np.integer):
                     raise FormsimError(f"{field}[{k}]", f"'{name}' ({node!r}) must be an integer")
                 if not 0 <= node < n:
-                    raise FormsimError(
-                        f"{field}[{k}]", f"agent {node} is out of range 0..{n - 1}"
-                    )
+                    raise FormsimError(f"{field}[{k}]", f"agent {node} is out of range 0..{n - 1}")
             a[dst, src] = w
         return cls(a, field=field, warn=warn)
 

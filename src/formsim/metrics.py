@@ -31,8 +31,16 @@ def _claim(holds: bool, value, note: str, tested: bool = True) -> dict:
     return {"holds": bool(holds), "value": val, "note": note, "tested": bool(tested)}
 
 
-def compute_metrics(scenario, t: np.ndarray, x: np.ndarray, v: np.ndarray, u: np.ndarray,
-                    lyapunov: np.ndarray, status: str, event=None) -> dict:
+def compute_metrics(
+    scenario,
+    t: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    u: np.ndarray,
+    lyapunov: np.ndarray,
+    status: str,
+    event=None,
+) -> dict:
     """All metrics of one run.
 
     Parameters
@@ -89,43 +97,65 @@ def compute_metrics(scenario, t: np.ndarray, x: np.ndarray, v: np.ndarray, u: np
         "max_control": float(np.linalg.norm(u, axis=-1).max()),
         "t_final": float(t[-1] if event is None else event.t),
     }
-    metrics["claims"] = _claims(scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc,
-                                status)
+    hit_obstacle = event is not None and event.obstacle is not None
+    metrics["claims"] = _claims(
+        scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc, status, hit_obstacle
+    )
     return metrics
 
 
-def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status) -> dict:
+def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstacle) -> dict:
     ftol, vtol = sc.formation_tolerance, sc.velocity_tolerance
     ended = "" if status == "ok" else f" (run ended early: {status})"
-    c1 = _claim(status == "ok" and ef[-1] < ftol, ef[-1],
-                f"final max |‖x_i-x_j‖ - h_ij| vs tolerance {ftol:g} m{ended}")
-    c2 = _claim(status == "ok" and ev[-1] < vtol, ev[-1],
-                f"final max ‖v_i - mean v‖ vs tolerance {vtol:g} m/s{ended}")
+    c1 = _claim(
+        status == "ok" and ef[-1] < ftol,
+        ef[-1],
+        f"final max |‖x_i-x_j‖ - h_ij| vs tolerance {ftol:g} m{ended}",
+    )
+    c2 = _claim(
+        status == "ok" and ev[-1] < vtol,
+        ev[-1],
+        f"final max ‖v_i - mean v‖ vs tolerance {vtol:g} m/s{ended}",
+    )
     if not sc.obstacles:
         c3 = _claim(True, None, "no obstacles in this scenario: vacuous", tested=False)
         c4 = _claim(True, None, "no obstacles in this scenario: vacuous", tested=False)
     else:
         mc = min(clear)
-        c3 = _claim(status != "collision" and mc > 0, mc,
-                    "min over t, i, k of δ_ik - r_k (m); > 0 means no agent entered an obstacle")
+        c3 = _claim(
+            not hit_obstacle and mc > 0,
+            mc,
+            "min over t, i, k of δ_ik - r_k (m); > 0 means no agent entered an obstacle",
+        )
         if not inside_zone.any():
-            c4 = _claim(True, None, "untested: no agent ever came within a detection radius, "
-                        "so no obstacle was met", tested=False)
+            c4 = _claim(
+                True,
+                None,
+                "untested: no agent ever came within a detection radius, so no obstacle was met",
+                tested=False,
+            )
         elif inside_zone[-1]:
-            c4 = _claim(False, ef[-1], "an agent is still within a detection radius at the end"
-                        f"{ended}")
+            c4 = _claim(
+                False, ef[-1], f"an agent is still within a detection radius at the end{ended}"
+            )
         else:
             k_exit = int(np.flatnonzero(inside_zone)[-1])
-            c4 = _claim(status == "ok" and ef[-1] < ftol, ef[-1],
-                        f"final formation error after the last agent left the detection zones "
-                        f"at t={t[k_exit + 1]:.3f} s, vs tolerance {ftol:g} m{ended}")
+            c4 = _claim(
+                status == "ok" and ef[-1] < ftol,
+                ef[-1],
+                f"final formation error after the last agent left the detection zones "
+                f"at t={t[k_exit + 1]:.3f} s, vs tolerance {ftol:g} m{ended}",
+            )
     tol_v = 1e-6 * max(1.0, abs(float(lyap[0])))
     caveat = ""
     if sc.reference is not None:
         caveat = "; the reference term (a departure) adds Σ v_i·u_i^r to dV/dt"
     elif sc.pairs != "all":
         caveat = "; with pairs='graph' eq. (17) is not the energy of the formation law"
-    c5 = _claim(max_inc <= tol_v, max_inc,
-                f"max V(t_k+1) - V(t_k) over samples; holds if <= {tol_v:.2g} "
-                f"(1e-6 of max(1, V(0))){caveat}")
+    c5 = _claim(
+        max_inc <= tol_v,
+        max_inc,
+        f"max V(t_k+1) - V(t_k) over samples; holds if <= {tol_v:.2g} "
+        f"(1e-6 of max(1, V(0))){caveat}",
+    )
     return {"C1": c1, "C2": c2, "C3": c3, "C4": c4, "C5": c5}

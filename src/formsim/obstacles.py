@@ -27,8 +27,7 @@ class Obstacle:
 
     __slots__ = ("center", "radius", "detection_radius")
 
-    def __init__(self, center, radius: float, detection_radius: float, *,
-                 field: str = "obstacle"):
+    def __init__(self, center, radius: float, detection_radius: float, *, field: str = "obstacle"):
         c = real_array(f"{field}.center", center, ndim=1)
         if c.size < 1:
             raise FormsimError(f"{field}.center", "must have at least one coordinate")
@@ -36,7 +35,7 @@ class Obstacle:
         big_r = real_scalar(f"{field}.detection_radius", detection_radius, positive=True)
         if not big_r > r:
             raise FormsimError(
-                f"{field}.detection_radius", f"({big_r:g}) must exceed radius ({r:g})"
+                f"{field}.detection_radius", f"({big_r!r}) must exceed radius ({r!r})"
             )
         c.setflags(write=False)
         self.center, self.radius, self.detection_radius = c, r, big_r
@@ -50,15 +49,20 @@ class Obstacle:
         return np.sqrt(((x - self.center) ** 2).sum(-1)) - self.radius
 
     def __eq__(self, other) -> bool:
-        return (isinstance(other, Obstacle) and np.array_equal(self.center, other.center)
-                and self.radius == other.radius
-                and self.detection_radius == other.detection_radius)
+        return (
+            isinstance(other, Obstacle)
+            and np.array_equal(self.center, other.center)
+            and self.radius == other.radius
+            and self.detection_radius == other.detection_radius
+        )
 
     __hash__ = None
 
     def __repr__(self) -> str:
-        return (f"Obstacle(center={self.center.tolist()}, radius={self.radius:g}, "
-                f"detection_radius={self.detection_radius:g})")
+        return (
+            f"Obstacle(center={self.center.tolist()}, radius={self.radius:g}, "
+            f"detection_radius={self.detection_radius:g})"
+        )
 
 
 class ObstacleField:

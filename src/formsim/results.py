@@ -83,9 +83,11 @@ class Result:
         return plotting.plot(self, kind, **kwargs)
 
     def __repr__(self) -> str:
-        return (f"Result(scenario={getattr(self.scenario, 'name', '?')!r}, "
-                f"status={self.status!r}, t_final={self.metrics.get('t_final')}, "
-                f"samples={self.t.size})")
+        return (
+            f"Result(scenario={getattr(self.scenario, 'name', '?')!r}, "
+            f"status={self.status!r}, t_final={self.metrics.get('t_final')}, "
+            f"samples={self.t.size})"
+        )
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,24 +25,96 @@ from .graph import KINDS, Graph
 from .obstacles import Obstacle
 from .potentials import KERNELS
 
-__all__ = ["Scenario", "TimeConfig", "ProtocolConfig", "Reference", "load_scenario",
-           "scenario_from_dict", "builtin_names", "builtin_text"]
+__all__ = [
+    "Scenario",
+    "TimeConfig",
+    "ProtocolConfig",
+    "Actuator",
+    "Reference",
+    "load_scenario",
+    "scenario_from_dict",
+    "builtin_names",
+    "builtin_text",
+]
 
 METHOD_NAMES = ("rk4", "dopri5")
+PROTOCOL_NAMES = ("paper", "linear-consensus", "olfati-saber")
+# Parameters of the rival protocols: (default, must be positive). ``None``: derived.
+PROTOCOL_OPTIONS = {
+    "linear-consensus": {"k_p": (1.0, True), "k_v": (2.0, True)},
+    "olfati-saber": {
+        "d": (None, True),
+        "ratio": (1.2, True),
+        "beta_ratio": (0.6, True),
+        "eps": (0.1, True),
+        "a": (5.0, True),
+        "b": (5.0, True),
+        "h_alpha": (0.2, True),
+        "h_beta": (0.9, True),
+        "c1_alpha": (3.0, True),
+        "c1_beta": (20.0, True),
+        "c1_gamma": (5.0, True),
+        "c2_alpha": (None, True),
+        "c2_beta": (None, True),
+        "c2_gamma": (None, True),
+    },
+    "cbf": {"margin": (0.1, False), "d_min": (None, False), "k0": (4.0, True), "k1": (4.0, True)},
+}
 
 # The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
 SCHEMA: dict[str, Any] = {
-    "name": None, "description": None,
-    "time": {"t_final": None, "dt": None, "method": None, "rtol": None, "atol": None,
-             "max_steps": None},
-    "agents": {"positions": None, "velocities": None, "count": None, "dim": None,
-               "seed": None},
+    "name": None,
+    "description": None,
+    "time": {
+        "t_final": None,
+        "dt": None,
+        "method": None,
+        "rtol": None,
+        "atol": None,
+        "max_steps": None,
+    },
+    "agents": {"positions": None, "velocities": None, "count": None, "dim": None, "seed": None},
     "graph": {"adjacency": None, "edges": None, "kind": None, "weight": None},
-    "formation": {"distances": None, "template": None, "shape": None, "side": None,
-                  "columns": None, "angle": None, "pairs": None},
-    "protocol": {"name": None, "a": None, "beta": None, "gamma": None, "kernel": None},
+    "formation": {
+        "distances": None,
+        "template": None,
+        "shape": None,
+        "side": None,
+        "columns": None,
+        "angle": None,
+        "pairs": None,
+    },
+    "protocol": {
+        "name": None,
+        "a": None,
+        "beta": None,
+        "gamma": None,
+        "kernel": None,
+        "linear-consensus": {"k_p": None, "k_v": None},
+        "olfati-saber": {
+            k: None
+            for k in (
+                "d",
+                "ratio",
+                "beta_ratio",
+                "eps",
+                "a",
+                "b",
+                "h_alpha",
+                "h_beta",
+                "c1_alpha",
+                "c1_beta",
+                "c1_gamma",
+                "c2_alpha",
+                "c2_beta",
+                "c2_gamma",
+            )
+        },
+        "cbf": {"margin": None, "d_min": None, "k0": None, "k1": None},
+    },
+    "actuator": {"u_max": None, "saturation": None},
     "obstacles": [{"center": None, "radius": None, "detection_radius": None}],
-    "reference": {"velocity": None, "gain": None, "agents": None},
+    "reference": {"velocity": None, "times": None, "gain": None, "agents": None},
     "events": {"collision_distance": None},
     "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
 }
@@ -67,22 +139,56 @@ class TimeConfig:
 
 @dataclass(frozen=True)
 class ProtocolConfig:
-    """``[protocol]``: the law and its gains (Wang & Li 2020, eq. 16)."""
+    """``[protocol]``: the law and its gains.
+
+    ``name`` is ``"paper"`` (Wang & Li 2020, eq. 16), ``"linear-consensus"`` or
+    ``"olfati-saber"``, optionally with ``"+cbf"`` for the safety filter. ``a``,
+    ``beta``, ``gamma`` and ``kernel`` are the paper's; ``options`` holds each rival's
+    parameters (``{"olfati-saber": {"d": 4.0, ...}, "cbf": {...}}``), only as given.
+    """
 
     name: str = "paper"
     a: float = 2.5
     beta: float = 15.0
     gamma: float = 4.0
     kernel: Any = "log-inverse-square"
+    options: dict = field(default_factory=dict)
+
+    @property
+    def base(self) -> str:
+        """The nominal protocol's name, without ``+cbf``."""
+        return self.name.removesuffix("+cbf")
+
+    @property
+    def cbf(self) -> bool:
+        return self.name.endswith("+cbf")
+
+    def option(self, protocol: str, key: str):
+        """A rival protocol's parameter, or its default (``None``: derived at build time)."""
+        default, _ = PROTOCOL_OPTIONS[protocol][key]
+        return self.options.get(protocol, {}).get(key, default)
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """``[actuator]``: saturation ``‖u_i‖ <= u_max`` (``"norm"``) or per component."""
+
+    u_max: float | None = None
+    saturation: str = "norm"
 
 
 @dataclass(frozen=True)
 class Reference:
-    """``[reference]``: the departure term ``u_i^r = -k_r (v_i - v_ref)`` on ``agents``."""
+    """``[reference]``: the departure term ``u_i^r = -k_r (v_i - v_ref(t))`` on ``agents``.
+
+    ``velocity`` is ``(d,)`` (constant) or ``(K, d)`` knots at ``times`` ``(K,)``
+    of a piecewise-linear schedule.
+    """
 
     velocity: np.ndarray
     gain: float
     agents: tuple[int, ...]
+    times: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +218,7 @@ class Scenario:
     graph: Graph
     formation: Formation
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    actuator: Actuator = field(default_factory=Actuator)
     pairs: str = "all"
     obstacles: tuple[Obstacle, ...] = ()
     reference: Reference | None = None
@@ -132,6 +239,21 @@ class Scenario:
         """A copy with fields replaced (``time=...``, ``positions=...``), re-validated."""
         return scenario_from_dict(_merge(self.to_dict(), _changes_to_dict(changes)))
 
+    def with_state(self, positions, velocities) -> Scenario:
+        """A copy with another initial state ``(n, d)`` each, validated like a file's."""
+        x = real_array("agents.positions", positions, ndim=2)
+        v = real_array("agents.velocities", velocities, ndim=2)
+        for name, arr in (("agents.positions", x), ("agents.velocities", v)):
+            if arr.shape != self.positions.shape:
+                raise ScenarioError(
+                    name,
+                    f"must have shape {self.n} x {self.dim}, got {arr.shape[0]} x {arr.shape[1]}",
+                )
+        _check_start(x, self.obstacles, self.collision_distance)
+        x.setflags(write=False)
+        v.setflags(write=False)
+        return replace(self, positions=x, velocities=v)
+
     def with_time(self, **changes) -> Scenario:
         """A copy with ``[time]`` fields replaced, e.g. ``with_time(rtol=1e-10)``."""
         return replace(self, time=_time_from_dict({**self.time.__dict__, **changes}, ""))
@@ -140,27 +262,47 @@ class Scenario:
         """The scenario as plain data in the TOML schema, fully resolved."""
         kernel = self.protocol.kernel
         if not isinstance(kernel, str):
-            raise FormsimError("protocol.kernel", "a user kernel object cannot be written "
-                               "to TOML; use a named kernel to save the scenario")
+            raise FormsimError(
+                "protocol.kernel",
+                "a user kernel object cannot be written "
+                "to TOML; use a named kernel to save the scenario",
+            )
         d: dict[str, Any] = {"name": self.name}
         if self.description:
             d["description"] = self.description
         d["time"] = {k: v for k, v in self.time.__dict__.items()}
-        d["agents"] = {"positions": self.positions.tolist(),
-                       "velocities": self.velocities.tolist()}
+        d["agents"] = {"positions": self.positions.tolist(), "velocities": self.velocities.tolist()}
         d["graph"] = {"adjacency": self.graph.adjacency.tolist()}
         d["formation"] = {"distances": self.formation.distances.tolist(), "pairs": self.pairs}
-        d["protocol"] = dict(self.protocol.__dict__)
+        d["protocol"] = {k: v for k, v in self.protocol.__dict__.items() if k != "options"}
+        for key, opts in self.protocol.options.items():
+            if opts:
+                d["protocol"][key] = dict(opts)
+        if self.actuator.u_max is not None:
+            d["actuator"] = {"u_max": self.actuator.u_max, "saturation": self.actuator.saturation}
         if self.obstacles:
-            d["obstacles"] = [{"center": o.center.tolist(), "radius": o.radius,
-                               "detection_radius": o.detection_radius} for o in self.obstacles]
+            d["obstacles"] = [
+                {
+                    "center": o.center.tolist(),
+                    "radius": o.radius,
+                    "detection_radius": o.detection_radius,
+                }
+                for o in self.obstacles
+            ]
         if self.reference is not None:
-            d["reference"] = {"velocity": self.reference.velocity.tolist(),
-                              "gain": self.reference.gain,
-                              "agents": list(self.reference.agents)}
+            ref = self.reference
+            d["reference"] = {
+                "velocity": ref.velocity.tolist(),
+                "gain": ref.gain,
+                "agents": list(ref.agents),
+            }
+            if ref.times is not None:
+                d["reference"]["times"] = ref.times.tolist()
         d["events"] = {"collision_distance": self.collision_distance}
-        d["metrics"] = {"formation_tolerance": self.formation_tolerance,
-                        "velocity_tolerance": self.velocity_tolerance}
+        d["metrics"] = {
+            "formation_tolerance": self.formation_tolerance,
+            "velocity_tolerance": self.velocity_tolerance,
+        }
         return d
 
     def to_toml(self) -> str:
@@ -172,6 +314,7 @@ class Scenario:
 
 # -- loading ---------------------------------------------------------------
 
+
 def builtin_names() -> list[str]:
     """Names of the scenarios shipped with formsim."""
     files = resources.files("formsim.scenarios")
@@ -181,13 +324,15 @@ def builtin_names() -> list[str]:
 def builtin_text(name: str) -> str:
     """The TOML text of a built-in scenario."""
     if name not in builtin_names():
-        raise ScenarioError("", f"no built-in scenario named {name!r}; "
-                            f"choose one of {builtin_names()} or give a path to a .toml file")
+        raise ScenarioError(
+            "",
+            f"no built-in scenario named {name!r}; "
+            f"choose one of {builtin_names()} or give a path to a .toml file",
+        )
     return resources.files("formsim.scenarios").joinpath(f"{name}.toml").read_text("utf-8")
 
 
-def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None
-                  ) -> Scenario:
+def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
     """Load a built-in scenario by name, or a TOML file by path.
 
     Parameters
@@ -226,19 +371,24 @@ def _read(name_or_path) -> tuple[str, str]:
     if isinstance(name_or_path, str) and "/" not in s and not s.endswith(".toml"):
         if s in builtin_names():
             return builtin_text(s), f"{s} (built-in)"
-        raise ScenarioError("", f"no built-in scenario named {s!r} and no such file; "
-                            f"choose one of {builtin_names()} or give a path to a .toml file")
+        raise ScenarioError(
+            "",
+            f"no built-in scenario named {s!r} and no such file; "
+            f"choose one of {builtin_names()} or give a path to a .toml file",
+        )
     path = Path(s)
     if path.is_dir():
         raise ScenarioError("", "is a directory; give the path of a .toml scenario file", s)
     if not path.exists():
-        raise ScenarioError("", "no such file; check the path, or run `formsim list` for "
-                            "the built-in names", s)
+        raise ScenarioError(
+            "", "no such file; check the path, or run `formsim list` for the built-in names", s
+        )
     try:
         return path.read_text("utf-8"), path.name
     except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError("", f"cannot read the file ({exc.__class__.__name__}); "
-                            "give a UTF-8 TOML file", s) from None
+        raise ScenarioError(
+            "", f"cannot read the file ({exc.__class__.__name__}); give a UTF-8 TOML file", s
+        ) from None
 
 
 def _unknown(key: str, valid, where: str) -> ScenarioError:
@@ -280,8 +430,9 @@ def _set_dotted(data: dict, key: str, value) -> None:
             if not isinstance(node, list) or not isinstance(schema, list):
                 raise ScenarioError(key, f"'{where}' is not an array of tables")
             if part >= len(node):
-                raise ScenarioError(key, f"index {part} is out of range: '{where}' has "
-                                    f"{len(node)} entries")
+                raise ScenarioError(
+                    key, f"index {part} is out of range: '{where}' has {len(node)} entries"
+                )
             schema = schema[0]
             if last:
                 node[part] = value
@@ -289,8 +440,9 @@ def _set_dotted(data: dict, key: str, value) -> None:
                 node = node[part]
             continue
         if not isinstance(schema, dict) or part not in schema:
-            raise _unknown(part, schema if isinstance(schema, dict) else {},
-                           (where + ".") if where else "")
+            raise _unknown(
+                part, schema if isinstance(schema, dict) else {}, (where + ".") if where else ""
+            )
         schema = schema[part]
         if last:
             node[part] = value
@@ -306,8 +458,9 @@ def _require(d: dict, key: str, where: str):
     return d[key]
 
 
-def _number(d: dict, key: str, where: str, default=None, *, positive=False,
-            nonnegative=False) -> float:
+def _number(
+    d: dict, key: str, where: str, default=None, *, positive=False, nonnegative=False
+) -> float:
     if key not in d:
         if default is None:
             raise ScenarioError(f"{where}.{key}", "missing required key")
@@ -328,21 +481,20 @@ def _integer(d: dict, key: str, where: str, default: int | None = None, minimum:
     return val
 
 
-def _string(d: dict, key: str, where: str, default: str | None = None,
-            choices=None) -> str:
+def _string(d: dict, key: str, where: str, default: str | None = None, choices=None) -> str:
     if key not in d:
         if default is None:
             raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
         return default
     val = d[key]
     if not isinstance(val, str):
-        raise ScenarioError(f"{where}.{key}" if where else key,
-                            f"expected a string, got {val!r}")
+        raise ScenarioError(f"{where}.{key}" if where else key, f"expected a string, got {val!r}")
     if choices is not None and val not in choices:
         near = difflib.get_close_matches(val, list(choices), n=1, cutoff=0.5)
         hint = f"did you mean {near[0]!r}? " if near else ""
-        raise ScenarioError(f"{where}.{key}", f"unknown value {val!r}; {hint}"
-                            f"choose one of {', '.join(choices)}")
+        raise ScenarioError(
+            f"{where}.{key}", f"unknown value {val!r}; {hint}choose one of {', '.join(choices)}"
+        )
     return val
 
 
@@ -356,15 +508,20 @@ def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:
     if not isinstance(method, str) or not (
         method in METHOD_NAMES or (method.startswith("scipy:") and len(method) > 6)
     ):
-        raise ScenarioError(f"{w}.method", f"unknown method {method!r}; use 'rk4', 'dopri5' "
-                            "or 'scipy:<name>' such as 'scipy:DOP853'")
+        raise ScenarioError(
+            f"{w}.method",
+            f"unknown method {method!r}; use 'rk4', 'dopri5' "
+            "or 'scipy:<name>' such as 'scipy:DOP853'",
+        )
     if method.startswith("scipy:"):
         import scipy.integrate
 
         cls = getattr(scipy.integrate, method[6:], None)
         if not (isinstance(cls, type) and issubclass(cls, scipy.integrate.OdeSolver)):
-            raise ScenarioError(f"{w}.method", f"scipy has no solver {method[6:]!r}; use "
-                                "RK45, RK23, DOP853, Radau, BDF or LSODA")
+            raise ScenarioError(
+                f"{w}.method",
+                f"scipy has no solver {method[6:]!r}; use RK45, RK23, DOP853, Radau, BDF or LSODA",
+            )
     rtol = _number(t, "rtol", w, 1e-8, positive=True)
     atol = _number(t, "atol", w, 1e-8, positive=True)
     max_steps = _integer(t, "max_steps", w, 10_000_000, minimum=1)
@@ -379,19 +536,26 @@ def _dims(agents: dict, formation: dict) -> tuple[int, int]:
         if arr.shape[0] < 1 or arr.shape[1] < 1:
             raise ScenarioError("agents.positions", "needs at least one agent with coordinates")
         if "count" in agents and agents["count"] != arr.shape[0]:
-            raise ScenarioError("agents.count", f"({agents['count']}) disagrees with the "
-                                f"{arr.shape[0]} rows of agents.positions; remove one")
+            raise ScenarioError(
+                "agents.count",
+                f"({agents['count']}) disagrees with the "
+                f"{arr.shape[0]} rows of agents.positions; remove one",
+            )
         return arr.shape[0], arr.shape[1]
     if pos is None and "count" not in agents:
-        raise ScenarioError("agents.positions", "missing required key (or give agents.count "
-                            "and a generator: positions = { box = [[lo...], [hi...]] })")
+        raise ScenarioError(
+            "agents.positions",
+            "missing required key (or give agents.count "
+            "and a generator: positions = { box = [[lo...], [hi...]] })",
+        )
     if "count" in agents:
         n = _integer(agents, "count", "agents", minimum=1)
     elif "template" in formation:
         n = len(formation["template"])
     else:
-        raise ScenarioError("agents.count", "missing required key: a generated start "
-                            "needs the number of agents")
+        raise ScenarioError(
+            "agents.count", "missing required key: a generated start needs the number of agents"
+        )
     dim = _integer(agents, "dim", "agents", 0, minimum=1) if "dim" in agents else 0
     if not dim:
         if isinstance(pos, dict) and "box" in pos:
@@ -404,26 +568,34 @@ def _dims(agents: dict, formation: dict) -> tuple[int, int]:
     return n, dim
 
 
-def _generate(spec, n: int, dim: int, rng: np.random.Generator, formation: Formation,
-              where: str) -> np.ndarray:
+def _generate(
+    spec, n: int, dim: int, rng: np.random.Generator, formation: Formation, where: str
+) -> np.ndarray:
     """Initial positions or velocities: explicit rows, or a seeded generator table."""
     if isinstance(spec, list):
         arr = real_array(where, spec, ndim=2)
         if arr.shape != (n, dim):
-            raise ScenarioError(where, f"must have shape {n} x {dim} ({n} agents in {dim}-D), "
-                                f"got {arr.shape[0]} x {arr.shape[1]}")
+            raise ScenarioError(
+                where,
+                f"must have shape {n} x {dim} ({n} agents in {dim}-D), "
+                f"got {arr.shape[0]} x {arr.shape[1]}",
+            )
         return arr
     if not isinstance(spec, dict):
-        raise ScenarioError(where, "must be a list of rows, or a generator table such as "
-                            "{ box = [[lo...], [hi...]] }")
+        raise ScenarioError(
+            where,
+            "must be a list of rows, or a generator table such as { box = [[lo...], [hi...]] }",
+        )
     for key in spec:
         if key not in GENERATOR_KEYS:
             raise _unknown(key, GENERATOR_KEYS, where + ".")
     if "box" in spec:
         box = real_array(f"{where}.box", spec["box"], ndim=2)
         if box.shape != (2, dim):
-            raise ScenarioError(f"{where}.box", f"must be [[lo...], [hi...]] with {dim} "
-                                f"coordinates each, got shape {box.shape}")
+            raise ScenarioError(
+                f"{where}.box",
+                f"must be [[lo...], [hi...]] with {dim} coordinates each, got shape {box.shape}",
+            )
         if (box[1] < box[0]).any():
             raise ScenarioError(f"{where}.box", "each upper bound must be >= its lower bound")
         return rng.uniform(box[0], box[1], size=(n, dim))
@@ -441,14 +613,19 @@ def _generate(spec, n: int, dim: int, rng: np.random.Generator, formation: Forma
 def _graph_from_dict(g: dict, n: int) -> Graph:
     given = [k for k in ("adjacency", "edges", "kind") if k in g]
     if len(given) != 1:
-        raise ScenarioError("graph", "give exactly one of adjacency, edges or kind"
-                            + (f" (got {', '.join(given)})" if given else ""))
+        raise ScenarioError(
+            "graph",
+            "give exactly one of adjacency, edges or kind"
+            + (f" (got {', '.join(given)})" if given else ""),
+        )
     try:
         if "adjacency" in g:
             arr = real_array("graph.adjacency", g["adjacency"], ndim=2)
             if arr.shape != (n, n):
-                raise ScenarioError("graph.adjacency", f"must be {n} x {n} for {n} agents, "
-                                    f"got {arr.shape[0]} x {arr.shape[1]}")
+                raise ScenarioError(
+                    "graph.adjacency",
+                    f"must be {n} x {n} for {n} agents, got {arr.shape[0]} x {arr.shape[1]}",
+                )
             return Graph(arr)
         if "edges" in g:
             if not isinstance(g["edges"], list):
@@ -466,22 +643,30 @@ def _graph_from_dict(g: dict, n: int) -> Graph:
 def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
     given = [k for k in ("distances", "template", "shape") if k in f]
     if len(given) != 1:
-        raise ScenarioError("formation", "give exactly one of distances, template or shape"
-                            + (f" (got {', '.join(given)})" if given else ""))
+        raise ScenarioError(
+            "formation",
+            "give exactly one of distances, template or shape"
+            + (f" (got {', '.join(given)})" if given else ""),
+        )
     for key in ("side", "columns", "angle"):
         if key in f and "shape" not in f:
             raise ScenarioError(f"formation.{key}", "only applies with formation.shape")
     if "distances" in f:
         h = real_array("formation.distances", f["distances"], ndim=2)
         if h.shape != (n, n):
-            raise ScenarioError("formation.distances", f"must be {n} x {n} for {n} agents, "
-                                f"got {h.shape[0]} x {h.shape[1]}")
+            raise ScenarioError(
+                "formation.distances",
+                f"must be {n} x {n} for {n} agents, got {h.shape[0]} x {h.shape[1]}",
+            )
         return Formation(h, dim)
     if "template" in f:
         p = real_array("formation.template", f["template"], ndim=2)
         if p.shape != (n, dim):
-            raise ScenarioError("formation.template", f"must have shape {n} x {dim} "
-                                f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}")
+            raise ScenarioError(
+                "formation.template",
+                f"must have shape {n} x {dim} "
+                f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}",
+            )
         return Formation.from_points(p)
     shape = _string(f, "shape", "formation", choices=SHAPES)
     side = _number(f, "side", "formation", 1.0, positive=True)
@@ -489,21 +674,41 @@ def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
     angle = _number(f, "angle", "formation", 90.0, positive=True)
     pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
     if pts.shape[1] > dim:
-        raise ScenarioError("formation.shape", f"a {shape} needs {pts.shape[1]}-D agents, "
-                            f"but agents live in {dim}-D")
-    return Formation.from_points(np.pad(pts, ((0, 0), (0, dim - pts.shape[1]))),
-                                 field="formation.shape")
+        raise ScenarioError(
+            "formation.shape",
+            f"a {shape} needs {pts.shape[1]}-D agents, but agents live in {dim}-D",
+        )
+    return Formation.from_points(
+        np.pad(pts, ((0, 0), (0, dim - pts.shape[1]))), field="formation.shape"
+    )
 
 
 def _protocol_from_dict(p: dict) -> ProtocolConfig:
-    name = _string(p, "name", "protocol", "paper", choices=("paper",))
+    choices = PROTOCOL_NAMES + tuple(f"{n}+cbf" for n in PROTOCOL_NAMES)
+    name = _string(p, "name", "protocol", "paper", choices=choices)
     a = _number(p, "a", "protocol", 2.5, nonnegative=True)
     beta = _number(p, "beta", "protocol", 15.0, nonnegative=True)
     gamma = _number(p, "gamma", "protocol", 4.0, nonnegative=True)
     kernel = p.get("kernel", "log-inverse-square")
     if isinstance(kernel, str):
-        kernel = _string(p, "kernel", "protocol", choices=tuple(KERNELS))
-    return ProtocolConfig(name, a, beta, gamma, kernel)
+        kernel = _string(p, "kernel", "protocol", "log-inverse-square", choices=tuple(KERNELS))
+    options = {}
+    for proto, spec in PROTOCOL_OPTIONS.items():
+        given = p.get(proto, {})
+        where = f"protocol.{proto}"
+        options[proto] = {
+            k: _number(given, k, where, positive=spec[k][1], nonnegative=not spec[k][1])
+            for k in given
+        }
+    return ProtocolConfig(name, a, beta, gamma, kernel, {k: v for k, v in options.items() if v})
+
+
+def _actuator_from_dict(a: dict) -> Actuator:
+    if not a:
+        return Actuator()
+    u_max = _number(a, "u_max", "actuator", positive=True)
+    mode = _string(a, "saturation", "actuator", "norm", choices=("norm", "component"))
+    return Actuator(u_max, mode)
 
 
 def scenario_from_dict(data: dict) -> Scenario:
@@ -514,6 +719,15 @@ def scenario_from_dict(data: dict) -> Scenario:
     ScenarioError
         Naming the key path of the first problem found.
     """
+    try:
+        return _scenario_from_dict(data)
+    except ScenarioError:
+        raise
+    except FormsimError as exc:
+        raise ScenarioError(exc.field, exc.reason) from None
+
+
+def _scenario_from_dict(data: dict) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError("", "a scenario must be a table of sections")
     data = copy.deepcopy(data)
@@ -529,13 +743,15 @@ def scenario_from_dict(data: dict) -> Scenario:
     formation = _formation_from_dict(fsec, n, dim)
     seed = _integer(agents, "seed", "agents", 0)
     rng = np.random.default_rng(seed)
-    positions = _generate(_require(agents, "positions", "agents"), n, dim, rng, formation,
-                          "agents.positions")
+    positions = _generate(
+        _require(agents, "positions", "agents"), n, dim, rng, formation, "agents.positions"
+    )
     vel_spec = agents.get("velocities", [[0.0] * dim for _ in range(n)])
     velocities = _generate(vel_spec, n, dim, rng, formation, "agents.velocities")
     graph = _graph_from_dict(_require(data, "graph", ""), n)
     pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
     protocol = _protocol_from_dict(data.get("protocol", {}))
+    actuator = _actuator_from_dict(data.get("actuator", {}))
     obstacles = []
     for k, ob in enumerate(data.get("obstacles", [])):
         where = f"obstacles[{k}]"
@@ -543,16 +759,35 @@ def scenario_from_dict(data: dict) -> Scenario:
             _require(ob, key, where)
         obstacle = Obstacle(ob["center"], ob["radius"], ob["detection_radius"], field=where)
         if obstacle.dim != dim:
-            raise ScenarioError(f"{where}.center", f"has {obstacle.dim} coordinates but "
-                                f"agents live in {dim}-D")
+            raise ScenarioError(
+                f"{where}.center", f"has {obstacle.dim} coordinates but agents live in {dim}-D"
+            )
         obstacles.append(obstacle)
     reference = None
     if "reference" in data:
         rsec = data["reference"]
-        vel = real_array("reference.velocity", _require(rsec, "velocity", "reference"), ndim=1)
-        if vel.size != dim:
-            raise ScenarioError("reference.velocity", f"needs {dim} components for {dim}-D "
-                                f"agents, got {vel.size}")
+        raw = _require(rsec, "velocity", "reference")
+        times = None
+        if "times" in rsec:
+            vel = real_array("reference.velocity", raw, ndim=2)
+            times = real_array("reference.times", rsec["times"], ndim=1)
+            if times.size != vel.shape[0] or times.size < 1:
+                raise ScenarioError(
+                    "reference.times",
+                    f"has {times.size} entries but "
+                    f"reference.velocity has {vel.shape[0]} rows; give one "
+                    "time per velocity row",
+                )
+            if (np.diff(times) <= 0).any():
+                raise ScenarioError("reference.times", "must be strictly increasing")
+            times.setflags(write=False)
+        else:
+            vel = real_array("reference.velocity", raw, ndim=1)
+        if vel.shape[-1] != dim:
+            raise ScenarioError(
+                "reference.velocity",
+                f"needs {dim} components for {dim}-D agents, got {vel.shape[-1]}",
+            )
         gain = _number(rsec, "gain", "reference", 1.0, nonnegative=True)
         who = rsec.get("agents", "all")
         if who == "all":
@@ -560,26 +795,40 @@ def scenario_from_dict(data: dict) -> Scenario:
         if not isinstance(who, list) or not all(
             isinstance(i, int) and not isinstance(i, bool) for i in who
         ):
-            raise ScenarioError("reference.agents", "must be \"all\" or a list of agent "
-                                "indices (from 0)")
+            raise ScenarioError(
+                "reference.agents", 'must be "all" or a list of agent indices (from 0)'
+            )
         for i in who:
             if not 0 <= i < n:
                 raise ScenarioError("reference.agents", f"agent {i} is out of range 0..{n - 1}")
         vel.setflags(write=False)
-        reference = Reference(vel, gain, tuple(sorted(set(who))))
-    collision_distance = _number(data.get("events", {}), "collision_distance", "events", 0.0,
-                                 nonnegative=True)
+        reference = Reference(vel, gain, tuple(sorted(set(who))), times)
+    collision_distance = _number(
+        data.get("events", {}), "collision_distance", "events", 0.0, nonnegative=True
+    )
     msec = data.get("metrics", {})
     ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
     vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
     _check_start(positions, obstacles, collision_distance)
     positions.setflags(write=False)
     velocities.setflags(write=False)
-    return Scenario(name=name, time=time, positions=positions, velocities=velocities,
-                    graph=graph, formation=formation, protocol=protocol, pairs=pairs,
-                    obstacles=tuple(obstacles), reference=reference,
-                    collision_distance=collision_distance, formation_tolerance=ftol,
-                    velocity_tolerance=vtol, description=description)
+    return Scenario(
+        name=name,
+        time=time,
+        positions=positions,
+        velocities=velocities,
+        graph=graph,
+        formation=formation,
+        protocol=protocol,
+        actuator=actuator,
+        pairs=pairs,
+        obstacles=tuple(obstacles),
+        reference=reference,
+        collision_distance=collision_distance,
+        formation_tolerance=ftol,
+        velocity_tolerance=vtol,
+        description=description,
+    )
 
 
 def _check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
@@ -588,17 +837,30 @@ def _check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
         i = int(np.argmin(clear))
         if clear[i] <= 0:
             dist = clear[i] + ob.radius
-            raise ScenarioError(f"agents.positions[{i}]", f"agent {i} starts inside "
-                                f"obstacles[{k}] (distance {dist:.4g} <= radius {ob.radius:g});"
-                                " move it out or shrink the obstacle")
-    if collision_distance > 0 and x.shape[0] > 1:
+            raise ScenarioError(
+                f"agents.positions[{i}]",
+                f"agent {i} starts inside "
+                f"obstacles[{k}] (distance {dist:.4g} <= radius {ob.radius:g});"
+                " move it out or shrink the obstacle",
+            )
+    if x.shape[0] > 1:
         d = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))
         d[np.diag_indices_from(d)] = np.inf
         i, j = np.unravel_index(np.argmin(d), d.shape)
+        if d[i, j] == 0:
+            raise ScenarioError(
+                "agents.positions",
+                f"agents {min(i, j)} and {max(i, j)} "
+                "start at the same point, where the formation potential is "
+                "infinite; move one of them",
+            )
         if d[i, j] <= collision_distance:
-            raise ScenarioError("agents.positions", f"agents {min(i, j)} and {max(i, j)} start "
-                                f"{d[i, j]:.4g} apart, within events.collision_distance "
-                                f"({collision_distance:g}); spread them out")
+            raise ScenarioError(
+                "agents.positions",
+                f"agents {min(i, j)} and {max(i, j)} start "
+                f"{d[i, j]:.4g} apart, within events.collision_distance "
+                f"({collision_distance:g}); spread them out",
+            )
 
 
 def _merge(base: dict, changes: dict) -> dict:
@@ -619,9 +881,18 @@ def _changes_to_dict(changes: dict) -> dict:
         elif k == "time" and isinstance(v, TimeConfig):
             out["time"] = dict(v.__dict__)
         elif k == "obstacles":
-            out["obstacles"] = [{"center": o.center.tolist(), "radius": o.radius,
-                                 "detection_radius": o.detection_radius} for o in v]
+            out["obstacles"] = [
+                {
+                    "center": o.center.tolist(),
+                    "radius": o.radius,
+                    "detection_radius": o.detection_radius,
+                }
+                for o in v
+            ]
         else:
-            raise FormsimError(k, "replace() takes positions, velocities, time or obstacles; "
-                               "edit to_dict() for other changes")
+            raise FormsimError(
+                k,
+                "replace() takes positions, velocities, time or obstacles; "
+                "edit to_dict() for other changes",
+            )
     return out

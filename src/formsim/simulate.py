@@ -41,8 +41,8 @@ def build_protocol(scenario: Scenario) -> PaperProtocol:
     if scenario.reference is not None:
         mask = np.zeros(scenario.n, dtype=bool)
         mask[list(scenario.reference.agents)] = True
-        reference = ReferenceVelocityTerm(scenario.reference.gain, scenario.reference.velocity,
-                                          mask)
+        ref = scenario.reference
+        reference = ReferenceVelocityTerm(ref.gain, ref.velocity, mask, ref.times)
     return PaperProtocol(formation, velocity, obstacle, reference)
 
 
@@ -68,22 +68,36 @@ class ClosedLoop:
 
     def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
         x, v = self.unpack(y)
-        return np.concatenate([v.ravel(), self.protocol.control(x, v).ravel()])
+        out = np.concatenate([v.ravel(), self.protocol.control(x, v, t).ravel()])
+        if not np.isfinite(out).all() and np.isfinite(y).all():
+            # A finite state with a non-finite input: kept so that a failed run can
+            # name the agents at fault (see diagnose).
+            self.last_nonfinite = (t, y.copy())
+        return out
+
+    last_nonfinite: tuple[float, np.ndarray] | None = None
+
+    def _max_speed(self, t, y) -> float:
+        v = self.unpack(y)[1]
+        return float(np.sqrt((v * v).sum(-1)).max())
 
     # -- events ---------------------------------------------------------------
     def events(self) -> list[Event]:
         evs = []
         f = self.field
         if len(f):
+
             def g_obstacle(t, y):
                 return float(f.clearance(self.unpack(y)[0]).min())
 
             def describe_obstacle(t, y):
                 i, k = self.obstacle_contact(y)
-                return (f"collision at t={t:.6f} s: agent {i} reached the surface of "
-                        f"obstacles[{k}] (distance to centre = radius {f.radius[k]:g} m)")
+                return (
+                    f"collision at t={t:.6f} s: agent {i} reached the surface of "
+                    f"obstacles[{k}] (distance to centre = radius {f.radius[k]:g} m)"
+                )
 
-            evs.append(Event("obstacle", g_obstacle, describe_obstacle))
+            evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed))
         dmin = self.scenario.collision_distance
         if dmin > 0 and self.n > 1:
             iu = np.triu_indices(self.n, 1)
@@ -94,10 +108,15 @@ class ClosedLoop:
 
             def describe_agents(t, y):
                 i, j = self.agent_contact(y)
-                return (f"collision at t={t:.6f} s: agents {i} and {j} came within "
-                        f"collision_distance {dmin:g} m")
+                return (
+                    f"collision at t={t:.6f} s: agents {i} and {j} came within "
+                    f"collision_distance {dmin:g} m"
+                )
 
-            evs.append(Event("agents", g_agents, describe_agents))
+            def relative_speed(t, y):
+                return 2.0 * self._max_speed(t, y)
+
+            evs.append(Event("agents", g_agents, describe_agents, relative_speed))
         return evs
 
     def obstacle_contact(self, y) -> tuple[int, int]:
@@ -112,14 +131,20 @@ class ClosedLoop:
         i, j = np.unravel_index(np.argmin(d), d.shape)
         return int(min(i, j)), int(max(i, j))
 
-    def diagnose(self, y) -> tuple[tuple[int, ...], str]:
-        """Agents whose input is non-finite at ``y`` (or the closest pair), and a sentence."""
+    def diagnose(self, t: float, y) -> tuple[tuple[int, ...], str]:
+        """Agents whose input is non-finite (or the closest pair), and a sentence.
+
+        Uses the last state at which the right-hand side was non-finite, if any, else
+        ``(t, y)``.
+        """
+        if self.last_nonfinite is not None:
+            t, y = self.last_nonfinite
         x, v = self.unpack(y)
         with np.errstate(all="ignore"):
-            u = self.protocol.control(x, v)
+            u = self.protocol.control(x, v, t)
         bad = tuple(int(i) for i in np.flatnonzero(~np.isfinite(u).all(axis=1)))
         if bad:
-            return bad, f"non-finite input for agent(s) {list(bad)}"
+            return bad, f"non-finite input for agent(s) {list(bad)} at t={t:.6g} s"
         if self.n > 1:
             i, j = self.agent_contact(y)
             dist = float(np.linalg.norm(x[i] - x[j]))
@@ -130,13 +155,16 @@ class ClosedLoop:
 def _time_options(scenario: Scenario, options: dict) -> Scenario:
     unknown = set(options) - set(_TIME_OPTIONS)
     if unknown:
-        raise FormsimError(sorted(unknown)[0], f"unknown option; simulate() takes "
-                           f"{', '.join(_TIME_OPTIONS)} (and progress)")
+        raise FormsimError(
+            sorted(unknown)[0],
+            f"unknown option; simulate() takes {', '.join(_TIME_OPTIONS)} (and progress)",
+        )
     return scenario.with_time(**options) if options else scenario
 
 
-def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None,
-             **options) -> Result:
+def simulate(
+    scenario: Scenario, *, progress: Callable[[float], None] | None = None, **options
+) -> Result:
     """Simulate one scenario.
 
     Parameters
@@ -163,8 +191,18 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = loop.pack(scenario.positions, scenario.velocities)
     start = _time.perf_counter()
-    sol = solve(loop, t_eval, y0, tc.method, rtol=tc.rtol, atol=tc.atol, dt=tc.dt,
-                events=loop.events(), max_steps=tc.max_steps, progress=progress)
+    sol = solve(
+        loop,
+        t_eval,
+        y0,
+        tc.method,
+        rtol=tc.rtol,
+        atol=tc.atol,
+        dt=tc.dt,
+        events=loop.events(),
+        max_steps=tc.max_steps,
+        progress=progress,
+    )
     wall = _time.perf_counter() - start
     x, v = loop.unpack(sol.y)
     event, status, message = None, "ok", "reached t_final"
@@ -180,27 +218,32 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
         status, message = "collision", rec.message
     elif sol.status == "failed":
         t_last = float(sol.t[-1])
-        agents, why = loop.diagnose(sol.y[-1])
+        agents, why = loop.diagnose(t_last, sol.y[-1])
         # The last stored sample is the last finite state on the output grid.
         event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
         status = "diverged"
         message = f"diverged after t={t_last:.6f} s: {sol.message}; {why}"
     protocol = loop.protocol
-    u_terms = protocol.control_terms(x, v)
+    u_terms = protocol.control_terms(x, v, sol.t)
     u = sum(u_terms.values())
     lyap = protocol.lyapunov(x, v)
     for arr in (u, lyap, *u_terms.values()):
         if not np.isfinite(arr).all():  # pragma: no cover - guarded by the events
             raise FloatingPointError("non-finite control in a stored sample; please report")
     metrics = compute_metrics(scenario, sol.t, x, v, u, lyap, status, event)
-    stats = {"method": tc.method, "nfev": sol.nfev, "nsteps": sol.nsteps,
-             "nrejected": sol.nrejected, "wall_time": wall}
-    return Result(scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event,
-                  stats)
+    stats = {
+        "method": tc.method,
+        "nfev": sol.nfev,
+        "nsteps": sol.nsteps,
+        "nrejected": sol.nrejected,
+        "wall_time": wall,
+    }
+    return Result(scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event, stats)
 
 
-def simulate_batch(scenario: Scenario, x0, v0, *, store: str = "final", every: int = 1,
-                   **options) -> BatchResult:
+def simulate_batch(
+    scenario: Scenario, x0, v0, *, store: str = "final", every: int = 1, **options
+) -> BatchResult:
     """Simulate one scenario from ``B`` initial states.
 
     Parameters
@@ -226,17 +269,17 @@ def simulate_batch(scenario: Scenario, x0, v0, *, store: str = "final", every: i
     v0 = real_array("v0", v0, ndim=3)
     shape = (scenario.n, scenario.dim)
     if x0.shape[1:] != shape or v0.shape != x0.shape:
-        raise FormsimError("x0", f"x0 and v0 must both have shape (B, {shape[0]}, {shape[1]}); "
-                           f"got {x0.shape} and {v0.shape}")
+        raise FormsimError(
+            "x0",
+            f"x0 and v0 must both have shape (B, {shape[0]}, {shape[1]}); "
+            f"got {x0.shape} and {v0.shape}",
+        )
     if store not in ("final", "trajectory"):
         raise FormsimError("store", f"({store!r}) must be 'final' or 'trajectory'")
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise FormsimError("every", f"({every!r}) must be a positive integer")
     scenario = _time_options(scenario, options)
-    results = []
-    for b in range(x0.shape[0]):
-        sc = scenario.replace(positions=x0[b], velocities=v0[b])
-        results.append(simulate(sc))
+    results = [simulate(scenario.with_state(x0[b], v0[b])) for b in range(x0.shape[0])]
     return _collect(results, store, every)
 
 
@@ -254,19 +297,29 @@ def _collect(results: list[Result], store: str, every: int) -> BatchResult:
     for key in results[0].metrics:
         if key == "claims":
             metrics["claims"] = {
-                c: {"holds": np.array([r.metrics["claims"][c]["holds"] for r in results]),
-                    "value": np.array([np.nan if r.metrics["claims"][c]["value"] is None
-                                       else r.metrics["claims"][c]["value"]
-                                       for r in results])}
-                for c in results[0].metrics["claims"]}
+                c: {
+                    "holds": np.array([r.metrics["claims"][c]["holds"] for r in results]),
+                    "value": np.array(
+                        [
+                            np.nan
+                            if r.metrics["claims"][c]["value"] is None
+                            else r.metrics["claims"][c]["value"]
+                            for r in results
+                        ]
+                    ),
+                }
+                for c in results[0].metrics["claims"]
+            }
         else:
-            metrics[key] = np.array([np.nan if r.metrics[key] is None else r.metrics[key]
-                                     for r in results], dtype=float)
+            metrics[key] = np.array(
+                [np.nan if r.metrics[key] is None else r.metrics[key] for r in results], dtype=float
+            )
     trajectories = None
     if store == "trajectory":
         trajectories = tuple(_subsample(r, every) for r in results)
-    return BatchResult(x_final, v_final, t_final, status, tuple(r.message for r in results),
-                       metrics, trajectories)
+    return BatchResult(
+        x_final, v_final, t_final, status, tuple(r.message for r in results), metrics, trajectories
+    )
 
 
 def _subsample(r: Result, every: int) -> Result:
@@ -275,5 +328,12 @@ def _subsample(r: Result, every: int) -> Result:
     from dataclasses import replace
 
     sl = slice(None, None, every)
-    return replace(r, t=r.t[sl], x=r.x[sl], v=r.v[sl], u=r.u[sl],
-                   u_terms={k: a[sl] for k, a in r.u_terms.items()}, lyapunov=r.lyapunov[sl])
+    return replace(
+        r,
+        t=r.t[sl],
+        x=r.x[sl],
+        v=r.v[sl],
+        u=r.u[sl],
+        u_terms={k: a[sl] for k, a in r.u_terms.items()},
+        lyapunov=r.lyapunov[sl],
+    )

@@ -64,22 +64,35 @@ def _make_stepper(method, fun, t0, y0, t_bound, rtol, atol, dt, max_step, adapti
         name = method.split(":", 1)[1]
         cls = getattr(scipy.integrate, name, None)
         if not (isinstance(cls, type) and issubclass(cls, scipy.integrate.OdeSolver)):
-            raise ValueError(f"unknown scipy method {name!r}; use RK45, RK23, DOP853, "
-                             "Radau, BDF or LSODA")
+            raise ValueError(
+                f"unknown scipy method {name!r}; use RK45, RK23, DOP853, Radau, BDF or LSODA"
+            )
         return cls(fun, t0, y0, t_bound, rtol=rtol, atol=atol, max_step=max_step)
     cls = METHODS.get(method)
     if cls is None:
-        raise ValueError(f"unknown method {method!r}; use one of {sorted(METHODS)} "
-                         "or 'scipy:<name>'")
-    return cls(fun, t0, y0, t_bound, rtol=rtol, atol=atol, dt=dt, max_step=max_step,
-               adaptive=adaptive)
+        raise ValueError(
+            f"unknown method {method!r}; use one of {sorted(METHODS)} or 'scipy:<name>'"
+        )
+    return cls(
+        fun, t0, y0, t_bound, rtol=rtol, atol=atol, dt=dt, max_step=max_step, adaptive=adaptive
+    )
 
 
-def solve(fun: Callable, t_eval: np.ndarray, y0: np.ndarray, method: str = "dopri5", *,
-          rtol: float = 1e-8, atol: float = 1e-8, dt: float | None = None,
-          adaptive: bool | None = None, events: Sequence[Event] = (),
-          max_steps: int = 10_000_000, max_step: float = np.inf,
-          progress: Callable[[float], None] | None = None) -> Solution:
+def solve(
+    fun: Callable,
+    t_eval: np.ndarray,
+    y0: np.ndarray,
+    method: str = "dopri5",
+    *,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    dt: float | None = None,
+    adaptive: bool | None = None,
+    events: Sequence[Event] = (),
+    max_steps: int = 10_000_000,
+    max_step: float = np.inf,
+    progress: Callable[[float], None] | None = None,
+) -> Solution:
     """Integrate ``dy/dt = fun(t, y)`` from ``t_eval[0]`` and sample it on ``t_eval``.
 
     Parameters
@@ -120,6 +133,19 @@ def solve(fun: Callable, t_eval: np.ndarray, y0: np.ndarray, method: str = "dopr
     n_out = 1
     g_prev = [ev.g(t0, y0) for ev in events]
     status, message, record = "ok", "", None
+    with np.errstate(all="ignore"):
+        f0 = np.asarray(fun(t0, y0), dtype=float)
+    if not np.isfinite(f0).all():
+        return Solution(
+            t_eval[:1].copy(),
+            out_y[:1].copy(),
+            "failed",
+            f"non-finite right-hand side at the initial state (t={t0:g} s)",
+            None,
+            1,
+            0,
+            0,
+        )
     stepper = _make_stepper(method, fun, t0, y0, t_end, rtol, atol, dt, max_step, adaptive)
     nsteps = 0
     while stepper.t < t_end:
@@ -133,6 +159,11 @@ def solve(fun: Callable, t_eval: np.ndarray, y0: np.ndarray, method: str = "dopr
                 msg = stepper.step()
         except StepFailed as exc:
             status, message = "failed", str(exc)
+            if exc.states and events:
+                # A state the failed step passed through may show a contact: it wins.
+                record = _event_on_chord(events, t_before, stepper.y, exc.states)
+                if record is not None:
+                    status, message = "event", record.message
             break
         nsteps += 1
         if msg is not None or getattr(stepper, "status", "running") == "failed":
@@ -172,8 +203,16 @@ def solve(fun: Callable, t_eval: np.ndarray, y0: np.ndarray, method: str = "dopr
         n_out = int(np.argmax(bad))
         ys = out_y[:n_out]
         status, message = "failed", message or "non-finite interpolated state"
-    return Solution(t_eval[:n_out].copy(), ys.copy(), status, message, record,
-                    int(stepper.nfev), nsteps, int(getattr(stepper, "nrejected", 0)))
+    return Solution(
+        t_eval[:n_out].copy(),
+        ys.copy(),
+        status,
+        message,
+        record,
+        int(stepper.nfev),
+        nsteps,
+        int(getattr(stepper, "nrejected", 0)),
+    )
 
 
 def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
@@ -184,14 +223,61 @@ def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
     times = probes + [t1]
     ta, ga = t0, g0
     for tb, gb in zip(times, values, strict=True):
-        if gb <= 0.0:
-            if gb == 0.0 and tb == t1:
-                return tb, y1
-            def g_of(t):
-                return ev.g(t, dense(t))
-
-            root = brentq(g_of, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps,
-                          maxiter=200) if ga > 0 else ta
-            return root, dense(root)
+        bracket = (ta, ga, tb, gb) if gb <= 0.0 else _scan(ev, dense, ta, ga, tb, gb, 0)
+        if bracket is not None:
+            return _refine(ev, dense, *bracket, t1, y1)
         ta, ga = tb, gb
+    return None
+
+
+def _scan(ev: Event, dense, ta, ga, tb, gb, depth):
+    """Prove ``g > 0`` on ``[ta, tb]`` from its rate bound, or bisect to a crossing."""
+    if ev.rate is None or depth > 40 or tb - ta <= 1e-12 * max(1.0, abs(tb)):
+        return None
+    tm = 0.5 * (ta + tb)
+    ym = dense(tm)
+    # 1.5: margin for the speed changing between the three points it is sampled at.
+    speed = 1.5 * max(ev.rate(ta, dense(ta)), ev.rate(tm, ym), ev.rate(tb, dense(tb)))
+    if ga + gb > speed * (tb - ta):
+        return None
+    gm = ev.g(tm, ym)
+    if gm <= 0.0:
+        return ta, ga, tm, gm
+    return _scan(ev, dense, ta, ga, tm, gm, depth + 1) or _scan(
+        ev, dense, tm, gm, tb, gb, depth + 1
+    )
+
+
+def _refine(ev: Event, dense, ta, ga, tb, gb, t1, y1):
+    if gb == 0.0 and tb == t1:
+        return tb, y1
+    if not ga > 0:
+        return ta, dense(ta)
+
+    def g_of(t):
+        return ev.g(t, dense(t))
+
+    root = brentq(g_of, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps, maxiter=200)
+    return root, dense(root)
+
+
+def _event_on_chord(events, t0, y0, states):
+    """The first event among the states of a failed step, located on its chord from y0."""
+    for t1, y1 in states:
+        if not t1 > t0:
+            continue
+        best = None
+        for ev in events:
+            if ev.g(t1, y1) > 0:
+                continue
+
+            def dense(t, _t0=t0, _y0=y0, _dt=t1 - t0, _dy=y1 - y0):
+                return _y0 + (t - _t0) / _dt * _dy
+
+            hit = _refine(ev, dense, t0, ev.g(t0, y0), t1, ev.g(t1, y1), t1, y1)
+            if best is None or hit[0] < best.t:
+                msg = ev.describe(hit[0], hit[1]) + " (located on a chord of a failed step)"
+                best = EventRecord(ev.name, hit[0], hit[1], msg)
+        if best is not None:
+            return best
     return None

@@ -22,11 +22,17 @@ class Event:
         ``g(t, y) -> float``, continuous, ``> 0`` before the event.
     describe
         ``describe(t, y) -> str``: a sentence for the result's message.
+    rate
+        Optional ``rate(t, y) -> float``, a bound on ``|dg/dt|`` near ``(t, y)``
+        (for a distance, the largest speed). With it the driver proves that ``g``
+        stays positive between its checks, or subdivides until it finds the crossing,
+        so a brief contact inside a long step is not missed.
     """
 
     name: str
     g: Callable[[float, np.ndarray], float]
     describe: Callable[[float, np.ndarray], str]
+    rate: Callable[[float, np.ndarray], float] | None = None
 
 
 @dataclass(frozen=True)

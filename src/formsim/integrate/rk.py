@@ -17,7 +17,17 @@ SAFETY, MIN_FACTOR, MAX_FACTOR = 0.9, 0.2, 10.0
 
 
 class StepFailed(RuntimeError):
-    """The stepper cannot continue (step size underflow or a non-finite fixed step)."""
+    """The stepper cannot continue (step size underflow or a non-finite fixed step).
+
+    For a failed fixed step, ``states`` lists the finite ``(t, y)`` the step passed
+    through (its stage states in time order, then its end state if finite), so the
+    driver can still check events on the step: a stage that lands exactly on a
+    singularity (an obstacle surface, say) is a contact, not a divergence.
+    """
+
+    def __init__(self, message: str, states=()):
+        super().__init__(message)
+        self.states = list(states)
 
 
 def _rms(x: np.ndarray) -> float:
@@ -47,9 +57,19 @@ class RungeKutta:
     error_order: int = 0
     n_stages: int
 
-    def __init__(self, fun, t0: float, y0: np.ndarray, t_bound: float, *,
-                 rtol: float = 1e-6, atol: float = 1e-8, dt: float | None = None,
-                 adaptive: bool | None = None, max_step: float = np.inf):
+    def __init__(
+        self,
+        fun,
+        t0: float,
+        y0: np.ndarray,
+        t_bound: float,
+        *,
+        rtol: float = 1e-6,
+        atol: float = 1e-8,
+        dt: float | None = None,
+        adaptive: bool | None = None,
+        max_step: float = np.inf,
+    ):
         self.fun = fun
         self.t = float(t0)
         self.y = np.array(y0, dtype=float)
@@ -76,9 +96,11 @@ class RungeKutta:
         """Fill ``self.K`` and return ``(y_new, f_new)``."""
         K = self.K
         K[0] = f
+        self._stages = []
         for s in range(1, self.n_stages):
-            dy = h * (self.A[s, :s] @ K[:s])
-            K[s] = self.fun(t + self.C[s] * h, y + dy)
+            ys = y + h * (self.A[s, :s] @ K[:s])
+            self._stages.append((t + self.C[s] * h, ys))
+            K[s] = self.fun(t + self.C[s] * h, ys)
         y_new = y + h * (self.B @ K[: self.n_stages])
         f_new = np.asarray(self.fun(t + h, y_new), dtype=float)
         K[-1] = f_new
@@ -103,8 +125,11 @@ class RungeKutta:
         with np.errstate(all="ignore"):
             y_new, f_new = self._rk_step(self.t, self.y, self.f, h)
         if not (np.isfinite(y_new).all() and np.isfinite(f_new).all()):
-            raise StepFailed(f"non-finite state in the fixed step from t={self.t:.6g} "
-                             f"to t={t_new:.6g}")
+            states = sorted(self._stages + [(t_new, y_new)], key=lambda p: p[0])
+            finite = [(ts, ys) for ts, ys in states if np.isfinite(ys).all()]
+            raise StepFailed(
+                f"non-finite state in the fixed step from t={self.t:.6g} to t={t_new:.6g}", finite
+            )
         self._accept(t_new, y_new, f_new, h)
 
     def _step_adaptive(self) -> None:
@@ -221,28 +246,35 @@ class DormandPrince(RungeKutta):
     """
 
     C = np.array([0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1])
-    A = np.array([
-        [0, 0, 0, 0, 0],
-        [1 / 5, 0, 0, 0, 0],
-        [3 / 40, 9 / 40, 0, 0, 0],
-        [44 / 45, -56 / 15, 32 / 9, 0, 0],
-        [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0],
-        [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656],
-    ])
+    A = np.array(
+        [
+            [0, 0, 0, 0, 0],
+            [1 / 5, 0, 0, 0, 0],
+            [3 / 40, 9 / 40, 0, 0, 0],
+            [44 / 45, -56 / 15, 32 / 9, 0, 0],
+            [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0],
+            [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656],
+        ]
+    )
     A = np.hstack([A, np.zeros((6, 1))])
     B = np.array([35 / 384, 0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
     E = np.array([-71 / 57600, 0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
-    P = np.array([
-        [1, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
-        [0, 0, 0, 0],
-        [0, 131558114200 / 32700410799, -68118460800 / 10900136933,
-         87487479700 / 32700410799],
-        [0, -1754552775 / 470086768, 14199869525 / 1410260304, -10690763975 / 1880347072],
-        [0, 127303824393 / 49829197408, -318862633887 / 49829197408,
-         701980252875 / 199316789632],
-        [0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
-        [0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423],
-    ])
+    P = np.array(
+        [
+            [1, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
+            [0, 0, 0, 0],
+            [0, 131558114200 / 32700410799, -68118460800 / 10900136933, 87487479700 / 32700410799],
+            [0, -1754552775 / 470086768, 14199869525 / 1410260304, -10690763975 / 1880347072],
+            [
+                0,
+                127303824393 / 49829197408,
+                -318862633887 / 49829197408,
+                701980252875 / 199316789632,
+            ],
+            [0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
+            [0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423],
+        ]
+    )
     order = 5
     error_order = 4
     n_stages = 6

@@ -1,13 +1,30 @@
 """Control protocols: sums of terms mapping states ``(..., n, d)`` to inputs."""
 
 from .base import Protocol, Term
-from .paper import PaperProtocol
+from .filters import CBFFilter, Saturated, saturate
+from .linear import LinearConsensusTerm, consensus_gain_margin
+from .olfati_saber import OlfatiSaberTerm
+from .paper import PaperProtocol, SumProtocol
 from .terms import (
-           FormationTerm,
-           ObstacleAvoidanceTerm,
-           ReferenceVelocityTerm,
-           VelocityConsensusTerm,
+    FormationTerm,
+    ObstacleAvoidanceTerm,
+    ReferenceVelocityTerm,
+    VelocityConsensusTerm,
 )
 
-__all__ = ["Protocol", "Term", "PaperProtocol", "FormationTerm", "VelocityConsensusTerm",
-           "ObstacleAvoidanceTerm", "ReferenceVelocityTerm"]
+__all__ = [
+    "Protocol",
+    "Term",
+    "PaperProtocol",
+    "SumProtocol",
+    "FormationTerm",
+    "VelocityConsensusTerm",
+    "ObstacleAvoidanceTerm",
+    "ReferenceVelocityTerm",
+    "LinearConsensusTerm",
+    "consensus_gain_margin",
+    "OlfatiSaberTerm",
+    "Saturated",
+    "CBFFilter",
+    "saturate",
+]

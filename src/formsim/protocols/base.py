@@ -10,15 +10,16 @@ import numpy as np
 class Term(ABC):
     """One additive part of a control law, ``u_i^term(x, v)``.
 
-    ``__call__`` takes positions and velocities of shape ``(..., n, d)`` and
-    returns the control contribution of the same shape. Terms that derive from
+    ``__call__`` takes positions and velocities of shape ``(..., n, d)`` and the
+    time ``t`` (a float, or an array of shape ``(...)``), and returns the control
+    contribution of shape ``(..., n, d)``. Only time-varying terms use ``t``. Terms that derive from
     a potential also give ``potential(x)`` with shape ``(...)``.
     """
 
     name: str
 
     @abstractmethod
-    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray: ...
+    def __call__(self, x: np.ndarray, v: np.ndarray, t=0.0) -> np.ndarray: ...
 
     def potential(self, x: np.ndarray) -> np.ndarray | None:
         """Scalar potential whose negative gradient this term is, or ``None``."""
@@ -35,15 +36,15 @@ class Protocol(ABC):
     name: str
     terms: tuple[Term, ...]
 
-    def control_terms(self, x: np.ndarray, v: np.ndarray) -> dict[str, np.ndarray]:
+    def control_terms(self, x: np.ndarray, v: np.ndarray, t=0.0) -> dict[str, np.ndarray]:
         """Each term's contribution, ``{name: (..., n, d)}``."""
-        return {t.name: t(x, v) for t in self.terms}
+        return {term.name: term(x, v, t) for term in self.terms}
 
-    def control(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def control(self, x: np.ndarray, v: np.ndarray, t=0.0) -> np.ndarray:
         """The total input ``u``, shape ``(..., n, d)``."""
-        u = self.terms[0](x, v)
-        for t in self.terms[1:]:
-            u = u + t(x, v)
+        u = self.terms[0](x, v, t)
+        for term in self.terms[1:]:
+            u = u + term(x, v, t)
         return u
 
     @abstractmethod

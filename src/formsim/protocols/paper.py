@@ -33,8 +33,13 @@ class PaperProtocol(Protocol):
 
     name = "paper"
 
-    def __init__(self, formation: FormationTerm, velocity: VelocityConsensusTerm,
-                 obstacle: ObstacleAvoidanceTerm, reference: ReferenceVelocityTerm | None = None):
+    def __init__(
+        self,
+        formation: FormationTerm,
+        velocity: VelocityConsensusTerm,
+        obstacle: ObstacleAvoidanceTerm,
+        reference: ReferenceVelocityTerm | None = None,
+    ):
         self.formation, self.velocity, self.obstacle = formation, velocity, obstacle
         self.reference = reference
         terms = (formation, velocity, obstacle)
@@ -45,12 +50,34 @@ class PaperProtocol(Protocol):
         kinetic = 0.5 * np.einsum("...ik,...ik->...", v, v)
         return kinetic + self.formation.potential(x) + self.obstacle.potential(x)
 
-    def lyapunov_rate(self, x, v):
+    def lyapunov_rate(self, x, v, t=0.0):
         """``dV/dt`` along the closed loop from EQUATIONS.md §9: ``Σ_i v_i · (u_i^v + u_i^r)``.
 
         Exact when the formation weights are symmetric (``pairs="all"``).
         """
         u = self.velocity(x, v)
         if self.reference is not None:
-            u = u + self.reference(x, v)
+            u = u + self.reference(x, v, t)
         return np.einsum("...ik,...ik->...", v, u)
+
+
+class SumProtocol(Protocol):
+    """A protocol that is a plain sum of terms, with the paper's V (eq. 17) as its energy.
+
+    Used for the rival protocols so that every protocol is measured by the same ``V``.
+
+    Parameters
+    ----------
+    name
+        The protocol's name.
+    terms
+        Its terms.
+    energy
+        A :class:`PaperProtocol` whose ``lyapunov`` gives ``V``.
+    """
+
+    def __init__(self, name: str, terms, energy: PaperProtocol):
+        self.name, self.terms, self._energy = name, tuple(terms), energy
+
+    def lyapunov(self, x, v):
+        return self._energy.lyapunov(x, v)

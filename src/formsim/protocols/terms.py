@@ -11,8 +11,12 @@ from ..obstacles import ObstacleField
 from ..potentials import Kernel, obstacle_potential, obstacle_potential_ds, velocity_adjust
 from .base import Term
 
-__all__ = ["FormationTerm", "VelocityConsensusTerm", "ObstacleAvoidanceTerm",
-           "ReferenceVelocityTerm"]
+__all__ = [
+    "FormationTerm",
+    "VelocityConsensusTerm",
+    "ObstacleAvoidanceTerm",
+    "ReferenceVelocityTerm",
+]
 
 
 def _pair_diff(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,7 +59,7 @@ class FormationTerm(Term):
         diff, s = _pair_diff(x)
         return diff, np.where(self._off, s, 1.0)
 
-    def __call__(self, x, v):
+    def __call__(self, x, v, t=0.0):
         diff, s = self._s(x)
         with np.errstate(divide="ignore", invalid="ignore"):
             coef = (2.0 * self.a) * self.weights * self.kernel.ds(s, self._h)
@@ -81,7 +85,7 @@ class VelocityConsensusTerm(Term):
         self.beta = float(beta)
         self.adjacency = np.asarray(adjacency, dtype=float)
 
-    def __call__(self, x, v):
+    def __call__(self, x, v, t=0.0):
         e = v[..., :, None, :] - v[..., None, :, :]
         psi = velocity_adjust(e, self.beta)
         return -np.einsum("ij,...ijk->...ik", self.adjacency, psi)
@@ -100,7 +104,7 @@ class ObstacleAvoidanceTerm(Term):
     def __init__(self, gamma: float, field: ObstacleField):
         self.gamma, self.field = float(gamma), field
 
-    def __call__(self, x, v):
+    def __call__(self, x, v, t=0.0):
         f = self.field
         if len(f) == 0:
             return np.zeros_like(x)
@@ -121,7 +125,7 @@ class ObstacleAvoidanceTerm(Term):
 
 
 class ReferenceVelocityTerm(Term):
-    """Departure from eq. (16): ``u_i^r = -k_r (v_i - v_ref)`` on a chosen set of agents.
+    """Departure from eq. (16): ``u_i^r = -k_r (v_i - v_ref(t))`` on a chosen set of agents.
 
     The paper's protocol has no reference: with zero mean initial velocity the
     group never travels to its obstacles. This term lets chosen agents (leaders)
@@ -133,17 +137,34 @@ class ReferenceVelocityTerm(Term):
     gain
         ``k_r >= 0``.
     velocity
-        ``(d,)`` reference velocity ``v_ref`` in m/s.
+        ``(d,)`` constant reference velocity in m/s, or ``(K, d)`` knots of a
+        piecewise-linear schedule at ``times``.
     mask
         ``(n,)`` booleans: which agents apply the term.
+    times
+        ``(K,)`` increasing knot times in s for a schedule; ``v_ref`` is held
+        constant before the first and after the last knot.
     """
 
     name = "reference"
 
-    def __init__(self, gain: float, velocity: np.ndarray, mask: np.ndarray):
+    def __init__(
+        self, gain: float, velocity: np.ndarray, mask: np.ndarray, times: np.ndarray | None = None
+    ):
         self.gain = float(gain)
         self.velocity = np.asarray(velocity, dtype=float)
+        self.times = None if times is None else np.asarray(times, dtype=float)
         self.mask = np.asarray(mask, dtype=bool)
 
-    def __call__(self, x, v):
-        return -self.gain * (v - self.velocity) * self.mask[:, None]
+    def reference_velocity(self, t) -> np.ndarray:
+        """``v_ref(t)``, shape ``t.shape + (d,)``."""
+        if self.times is None:
+            return np.broadcast_to(self.velocity, np.shape(t) + self.velocity.shape[-1:])
+        cols = [
+            np.interp(t, self.times, self.velocity[:, k]) for k in range(self.velocity.shape[1])
+        ]
+        return np.stack(cols, axis=-1)
+
+    def __call__(self, x, v, t=0.0):
+        vref = self.reference_velocity(t)[..., None, :]
+        return -self.gain * (v - vref) * self.mask[:, None]

@@ -1,0 +1,205 @@
+"""An animated GIF of a run: agents with trails, obstacles and the formation edges.
+
+Drawn on a pyplot-free :class:`matplotlib.figure.Figure` and written frame by
+frame with :class:`matplotlib.animation.PillowWriter`, so it needs no display.
+3-D runs are shown in their x-y projection; 1-D runs on the x axis.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.animation import PillowWriter
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+
+from .plotting import _LEGEND_MAX, agent_colors, agent_labels, formation_edges
+
+__all__ = ["save_animation"]
+
+
+def _planar(arr: np.ndarray) -> np.ndarray:
+    """The first two coordinates of ``(..., d)``; 1-D runs get y = 0."""
+    if arr.shape[-1] >= 2:
+        return arr[..., :2]
+    return np.concatenate([arr, np.zeros_like(arr)], axis=-1)
+
+
+def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: float = 80) -> Path:
+    """Write an animated GIF of ``result``.
+
+    Parameters
+    ----------
+    result : Result
+        From :func:`formsim.simulate`.
+    path : str or Path
+        The ``.gif`` to write; its folder is created if missing.
+    fps : int
+        Frames per second of the GIF.
+    max_frames : int
+        At most this many frames, evenly spaced over the stored samples (plus the
+        event state, when the run ended in one).
+    dpi : float
+        Resolution; the figure is 7 in wide, its height follows the data.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    if isinstance(fps, bool) or not isinstance(fps, int | np.integer) or fps < 1:
+        raise ValueError(f"fps: ({fps!r}) must be a positive integer")
+    if (
+        isinstance(max_frames, bool)
+        or not isinstance(max_frames, int | np.integer)
+        or max_frames < 2
+    ):
+        raise ValueError(f"max_frames: ({max_frames!r}) must be an integer >= 2")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sc = result.scenario
+    t, x = result.t, result.x
+    ev = result.event
+    if ev is not None and ev.t > t[-1]:
+        t = np.append(t, ev.t)
+        x = np.concatenate([x, ev.x[None]], axis=0)
+    p = _planar(x)
+    n = p.shape[1]
+    frames = np.unique(np.linspace(0, t.size - 1, min(max_frames, t.size)).round().astype(int))
+    if frames.size < 2 and t.size >= 1:  # one stored sample: show it twice, still a movie
+        frames = np.array([0, t.size - 1])
+
+    pts = [p.reshape(-1, 2)]
+    for ob in sc.obstacles:
+        pts.append(_planar(ob.center) + ob.detection_radius * np.array([[-1.0, -1.0], [1.0, 1.0]]))
+    pts = np.concatenate(pts)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.05 * max(float((hi - lo).max()), 1.0)
+    lo, hi = lo - pad, hi + pad
+    # Shape the frame like the data (equal aspect), so it is not mostly blank.
+    ratio = float((hi[1] - lo[1]) / (hi[0] - lo[0]))
+    fig = Figure(
+        figsize=(7.0, float(np.clip(6.2 * ratio, 2.5, 6.5)) + 1.0), dpi=dpi, layout="constrained"
+    )
+    ax = fig.add_subplot()
+    colors = agent_colors(n)
+    for ob in sc.obstacles:
+        c = _planar(ob.center)
+        ax.add_patch(Circle(c, ob.radius, facecolor="0.55", edgecolor="0.25", zorder=1))
+        ax.add_patch(
+            Circle(
+                c, ob.detection_radius, facecolor="none", edgecolor="0.25", linestyle="--", zorder=1
+            )
+        )
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)" if sc.dim >= 2 else "")
+    ax.grid(True, alpha=0.3)
+    view = {1: " (on the x axis)", 2: "", 3: " (x–y projection)"}.get(sc.dim, " (x1–x2)")
+    title = f"{sc.name}{view}"
+    if result.status != "ok" and ev is not None:
+        title += f"\n[{result.status} at t = {ev.t:.4g} s]"
+    ax.set_title(title, fontsize="medium")
+
+    lw = 1.2 if n <= _LEGEND_MAX else 0.5
+    ax.scatter(
+        p[0, :, 0],
+        p[0, :, 1],
+        s=16 if n <= _LEGEND_MAX else 4,
+        facecolors="none",
+        edgecolors=colors,
+        linewidths=0.8,
+        zorder=2,
+    )  # where each trail starts
+    trails = [
+        ax.plot([], [], color=colors[i], linewidth=lw, alpha=0.7, zorder=3)[0] for i in range(n)
+    ]
+    edges = formation_edges(sc.formation.distances)
+    links = LineCollection([], colors="0.2", linewidths=1.0, zorder=4)
+    ax.add_collection(links)
+    dots = ax.scatter(
+        p[0, :, 0],
+        p[0, :, 1],
+        s=36 if n <= _LEGEND_MAX else 10,
+        c=colors,
+        edgecolors="k",
+        linewidths=0.5,
+        zorder=5,
+    )
+    stamp = ax.text(
+        0.02,
+        0.97,
+        "",
+        transform=ax.transAxes,
+        va="top",
+        ha="left",
+        fontsize="small",
+        bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"),
+    )
+    if n <= _LEGEND_MAX:
+        ax.legend(
+            handles=[
+                Line2D([], [], color=colors[i], marker="o", label=lab)
+                for i, lab in enumerate(agent_labels(n))
+            ],
+            fontsize="x-small",
+            loc="lower right",
+            framealpha=0.8,
+        )
+    else:
+        stamp.set_text(f"{n} agents")
+    mark = ax.plot(
+        [],
+        [],
+        color="red",
+        marker="x",
+        markersize=10,
+        markeredgewidth=2.2,
+        linestyle="none",
+        zorder=10,
+    )[0]
+
+    # Draw everything that does not move once, into a background image; each frame
+    # then draws only the image, the trails, dots, edges and time stamp (text layout
+    # of ticks and legend made frames 5x slower).
+    moving = [*trails, links, dots, stamp, mark]
+    for artist in moving:
+        artist.set_visible(False)
+    canvas = FigureCanvasAgg(fig)
+    fig.draw_without_rendering()
+    fig.set_layout_engine(None)  # None, not "none": a placeholder engine redraws per save
+    canvas.draw()
+    background = np.asarray(canvas.buffer_rgba()).copy()
+    static = [*ax.patches, ax.title, *([ax.legend_] if ax.legend_ is not None else [])]
+    for artist in static:
+        artist.set_visible(False)
+    ax.set_axis_off()
+    fig.figimage(background, zorder=-1, origin="upper")
+    for artist in moving:
+        artist.set_visible(True)
+    # Trails through at most ~1000 samples: long runs (8000 samples) drew 8x slower.
+    trail_idx = np.unique(np.linspace(0, t.size - 1, min(t.size, 1000)).round().astype(int))
+    writer = PillowWriter(fps=int(fps))
+    with writer.saving(fig, str(path), dpi):
+        for k in frames:
+            past = np.append(trail_idx[trail_idx < k], k)
+            for i, line in enumerate(trails):
+                line.set_data(p[past, i, 0], p[past, i, 1])
+            dots.set_offsets(p[k])
+            links.set_segments(p[k][edges] if len(edges) else [])
+            label = f"t = {t[k]:6.2f} s"
+            if n > _LEGEND_MAX:
+                label += f"   ({n} agents)"
+            if ev is not None and k == t.size - 1 and ev.agents:
+                pe = _planar(ev.x[list(ev.agents)])
+                mark.set_data(pe[:, 0], pe[:, 1])
+                label += f"\n{result.status}: {ev.kind} event"
+            stamp.set_text(label)
+            writer.grab_frame()
+    return path

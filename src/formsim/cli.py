@@ -1,0 +1,210 @@
+"""The ``formsim`` command.
+
+Exit codes: 0 ok; 1 a run ended on an event (collision or divergence), after its
+outputs were written; 2 bad input (one line on stderr, no traceback); 3 an
+internal error (one line; set ``FORMSIM_DEBUG=1`` for the traceback).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tomllib
+from contextlib import contextmanager
+from pathlib import Path
+
+import click
+
+from .errors import FormsimError
+
+EXIT_OK, EXIT_EVENT, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+
+
+def _parse_sets(items: tuple[str, ...]) -> dict:
+    """``KEY=VALUE`` pairs; VALUE is read as a TOML value, else taken as a string."""
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise FormsimError("--set", f"{item!r} must look like KEY=VALUE, e.g. time.rtol=1e-10")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        out[key.strip()] = value
+    return out
+
+
+@contextmanager
+def _progress(total: float, label: str):
+    """A progress bar over simulated time that appears only after about a second."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=round(total, 6),
+        desc=label,
+        unit="s sim",
+        delay=1.0,
+        leave=False,
+        file=sys.stderr,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| "
+        "{n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
+    )
+    last = [0.0]
+
+    def update(t: float) -> None:
+        bar.update(t - last[0])
+        last[0] = t
+
+    try:
+        yield update
+    finally:
+        bar.close()
+
+
+def _load(scenario: str, sets: tuple[str, ...]):
+    from .scenario import load_scenario
+
+    return load_scenario(scenario, _parse_sets(sets))
+
+
+def _run_one(sc, out: Path, plots: bool, animate: bool, quiet: bool = False):
+    from .output import write_run
+    from .simulate import simulate
+
+    with _progress(sc.time.t_final, f"simulating {sc.name}") as update:
+        result = simulate(sc, progress=update)
+    write_run(result, out, plots=plots, animate=animate)
+    if not quiet:
+        m = result.metrics
+        conv = m["convergence_time"]
+        click.echo(f"{sc.name}: {result.status}: {result.message}")
+        click.echo(f"  formation_error       {m['formation_error']:.6g} m")
+        click.echo(f"  velocity_disagreement {m['velocity_disagreement']:.6g} m/s")
+        click.echo(f"  convergence_time      {'never' if conv is None else f'{conv:.3f} s'}")
+        if m["min_obstacle_clearance"]:
+            clear = ", ".join(f"{c:.4g}" for c in m["min_obstacle_clearance"])
+            click.echo(f"  min_obstacle_clearance [{clear}] m")
+        claims = " ".join(
+            f"{k}={'yes' if c['holds'] else 'no'}" + ("" if c["tested"] else "(vacuous)")
+            for k, c in m["claims"].items()
+        )
+        click.echo(f"  claims                {claims}")
+        click.echo(
+            f"  solver {result.stats['method']}: {result.stats['nsteps']} steps, "
+            f"{result.stats['nfev']} evaluations, {result.stats['wall_time']:.3f} s"
+        )
+        click.echo(f"  outputs in {out}/")
+    return result
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="formsim")
+def cli():
+    """formsim: formation control with obstacle avoidance (Wang & Li 2020), simulated exactly."""
+
+
+@cli.command()
+@click.argument("scenario", default="paper-b")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default="formsim-out",
+    show_default=True,
+    help="Output directory.",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a scenario key, e.g. --set time.rtol=1e-10 (repeatable).",
+)
+@click.option("--no-plots", is_flag=True, help="Skip the figures.")
+@click.option("--animate", is_flag=True, help="Also write animation.gif.")
+def run(scenario, out, sets, no_plots, animate):
+    """Simulate SCENARIO (a built-in name or a .toml path; default paper-b)."""
+    sc = _load(scenario, sets)
+    result = _run_one(sc, Path(out), not no_plots, animate)
+    sys.exit(EXIT_OK if result.status == "ok" else EXIT_EVENT)
+
+
+@cli.command(name="list")
+def list_():
+    """List the built-in scenarios."""
+    from .scenario import builtin_names, load_scenario
+
+    for name in builtin_names():
+        sc = load_scenario(name)
+        first = sc.description.split(". ")[0].replace("\n", " ")
+        click.echo(
+            f"{name:18s} {sc.n:3d} agents, {sc.dim}-D, {len(sc.obstacles)} obstacles. {first[:70]}"
+        )
+
+
+@cli.command()
+@click.argument("name")
+def show(name):
+    """Print a built-in scenario's TOML, to start your own from."""
+    from .scenario import builtin_text
+
+    click.echo(builtin_text(name), nl=False)
+
+
+@cli.command()
+@click.argument("file")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE")
+def validate(file, sets):
+    """Check a scenario file without running it."""
+    sc = _load(file, sets)
+    click.echo(
+        f"{file}: ok ({sc.name}: {sc.n} agents in {sc.dim}-D, "
+        f"{len(sc.obstacles)} obstacles, method {sc.time.method})"
+    )
+
+
+@cli.command()
+@click.option(
+    "--out", "out", type=click.Path(file_okay=False), default="formsim-reproduce", show_default=True
+)
+def reproduce(out):
+    """Run the paper's Examples A and B and write REPORT.md with figures."""
+    from .report import write_report
+
+    path = write_report(Path(out), progress=_progress)
+    click.echo(f"report written to {path}")
+
+
+def main(argv=None) -> None:
+    """Entry point: run the CLI, mapping errors to exit codes without tracebacks."""
+    try:
+        cli.main(args=argv, prog_name="formsim", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.UsageError as exc:
+        click.echo(f"error: {exc.format_message()}", err=True)
+        sys.exit(EXIT_INPUT)
+    except click.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    except FormsimError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INPUT)
+    except SystemExit:
+        raise
+    except BrokenPipeError:
+        sys.exit(EXIT_OK)
+    except Exception as exc:  # noqa: BLE001 - the CLI never shows a traceback
+        if os.environ.get("FORMSIM_DEBUG"):
+            raise
+        click.echo(
+            f"internal error: {type(exc).__name__}: {exc} "
+            "(set FORMSIM_DEBUG=1 for the traceback; please report)",
+            err=True,
+        )
+        sys.exit(EXIT_INTERNAL)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Writing a run to disk: summary.json, trajectory.csv/.npz, scenario.toml (and figures).
+
+The ``summary.json`` schema is documented in ``docs/outputs.md``. Every number in
+it is finite or ``null``; wall-clock timings are left out so that re-running the
+written ``scenario.toml`` reproduces the file byte for byte.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .results import Result
+
+__all__ = ["summary_dict", "write_run", "SUMMARY_KEYS"]
+
+SUMMARY_KEYS = (
+    "formsim_version",
+    "scenario",
+    "status",
+    "message",
+    "t_final",
+    "final",
+    "metrics",
+    "event",
+    "solver",
+    "n_agents",
+    "dim",
+)
+
+
+def summary_dict(result: Result) -> dict:
+    """The content of ``summary.json`` for one run."""
+    ev = result.event
+    final_x = ev.x if ev is not None else result.x[-1]
+    final_v = ev.v if ev is not None else result.v[-1]
+    event = None
+    if ev is not None:
+        event = {"kind": ev.kind, "t": ev.t, "agents": list(ev.agents), "obstacle": ev.obstacle}
+    solver = {k: v for k, v in result.stats.items() if k != "wall_time"}
+    sc = result.scenario
+    return {
+        "formsim_version": __version__,
+        "scenario": sc.name,
+        "status": result.status,
+        "message": result.message,
+        "t_final": result.metrics["t_final"],
+        "n_agents": sc.n,
+        "dim": sc.dim,
+        "final": {"x": final_x.tolist(), "v": final_v.tolist()},
+        "metrics": result.metrics,
+        "event": event,
+        "solver": solver,
+    }
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def write_trajectory_csv(result: Result, path: Path) -> None:
+    """Long form: one row per time and agent, ``t, agent, x, y[, z], vx, vy[, vz], ux, ...``."""
+    axes = (
+        "xyz"[: result.scenario.dim]
+        if result.scenario.dim <= 3
+        else [f"q{k}" for k in range(result.scenario.dim)]
+    )
+    cols = ["t", "agent", *axes, *(f"v{a}" for a in axes), *(f"u{a}" for a in axes)]
+    T, n, d = result.x.shape
+    t = np.repeat(result.t, n)[:, None]
+    agent = np.tile(np.arange(n), T)[:, None]
+    body = np.hstack(
+        [t, agent, result.x.reshape(-1, d), result.v.reshape(-1, d), result.u.reshape(-1, d)]
+    )
+    fmt = ["%.10g", "%d"] + ["%.17g"] * (3 * d)
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(buf, body, delimiter=",", header=",".join(cols), comments="", fmt=fmt)
+    _atomic_write(path, buf.getvalue().encode())
+
+
+def write_run(
+    result: Result, out_dir: str | Path, *, plots: bool = True, animate: bool = False
+) -> list[Path]:
+    """Write every output of one run into ``out_dir``; return the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    summary = out / "summary.json"
+    _atomic_write(
+        summary, (json.dumps(summary_dict(result), indent=2, ensure_ascii=False) + "\n").encode()
+    )
+    written.append(summary)
+    csv = out / "trajectory.csv"
+    write_trajectory_csv(result, csv)
+    written.append(csv)
+    npz = out / "trajectory.npz"
+    arrays = {
+        "t": result.t,
+        "x": result.x,
+        "v": result.v,
+        "u": result.u,
+        "lyapunov": result.lyapunov,
+    }
+    arrays.update({f"u_{k}": a for k, a in result.u_terms.items()})
+    tmp = out / "trajectory.tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, npz)
+    written.append(npz)
+    toml = out / "scenario.toml"
+    _atomic_write(toml, result.scenario.to_toml().encode())
+    written.append(toml)
+    if plots:
+        from .plotting import save_figures
+
+        written += save_figures(result, out)
+    if animate:
+        from .animation import save_animation
+
+        gif = out / "animation.gif"
+        save_animation(result, gif)
+        written.append(gif)
+    return written

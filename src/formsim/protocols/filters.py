@@ -1,0 +1,211 @@
+"""Wrappers applied after a nominal protocol: actuator saturation and a CBF safety filter."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..obstacles import ObstacleField
+from .base import Protocol
+
+__all__ = ["saturate", "Saturated", "CBFFilter"]
+
+
+def saturate(u: np.ndarray, u_max: float, mode: str = "norm") -> np.ndarray:
+    """Clip each agent's input: ``‖u_i‖ <= u_max`` (``"norm"``) or ``|u_ik| <= u_max``."""
+    if mode == "component":
+        return np.clip(u, -u_max, u_max)
+    norm = np.sqrt((u * u).sum(-1, keepdims=True))
+    scale = np.minimum(1.0, u_max / np.maximum(norm, np.finfo(float).tiny))
+    return u * scale
+
+
+class Saturated(Protocol):
+    """``sat(u_nominal)``: the nominal protocol, then actuator saturation.
+
+    ``control_terms`` reports the nominal (unsaturated) terms; ``control`` the
+    saturated input actually applied. Under saturation the obstacle barrier is no
+    longer infinite, so collisions become possible; the events catch them.
+    """
+
+    def __init__(self, inner: Protocol, u_max: float, mode: str = "norm"):
+        self.inner, self.u_max, self.mode = inner, float(u_max), mode
+        self.name = inner.name
+        self.terms = inner.terms
+
+    def nominal(self, x, v, t=0.0):
+        return self.inner.control(x, v, t)
+
+    def control(self, x, v, t=0.0):
+        return saturate(self.inner.control(x, v, t), self.u_max, self.mode)
+
+    def control_terms(self, x, v, t=0.0):
+        return self.inner.control_terms(x, v, t)
+
+    def lyapunov(self, x, v):
+        return self.inner.lyapunov(x, v)
+
+
+class CBFFilter(Protocol):
+    """A control-barrier-function safety filter around a nominal protocol.
+
+    For double integrators each barrier ``h`` has relative degree two; the filter
+    enforces the exponential CBF condition (Nguyen & Sreenath 2016)
+
+        ḧ + k1 ḣ + k0 h >= 0,
+
+    which is affine in ``u``, for obstacles ``h_ik = ‖x_i − O_k‖² − (r_k + margin)²`` and,
+    if ``d_min > 0``, agent pairs ``h_ij = ‖x_i − x_j‖² − d_min²``. Each evaluation
+    solves the minimal change ``min ‖u − u_nom‖²`` subject to these constraints
+    (and ``u_max``): in closed form when one constraint applies and there is no
+    ``u_max``, else as one QP over all agents (qpsolvers with quadprog, an exact
+    active-set method, so the closed loop stays a smooth ODE). ``‖u_i‖ <= u_max``
+    is imposed as the inscribed 16-gon in 2-D, or the inscribed box in other
+    dimensions, so the result never exceeds ``u_max``.
+
+    If the QP is infeasible the filter applies the least-violating input (a QP with
+    penalised slacks) and counts it: ``infeasible`` (calls) is reported in the
+    result's metrics, never hidden.
+
+    Parameters
+    ----------
+    nominal
+        The protocol whose input is filtered (saturation, if any, is the filter's
+        ``u_max``: pass the unsaturated protocol).
+    field
+        Obstacles.
+    margin
+        Extra clearance beyond ``r`` (m).
+    d_min
+        Minimum inter-agent distance (m); 0 turns the pair constraints off.
+    k0, k1
+        ECBF gains; ``s² + k1 s + k0`` must have real negative roots (default
+        ``(s + 2)²``).
+    """
+
+    def __init__(
+        self,
+        nominal: Protocol,
+        field: ObstacleField,
+        *,
+        margin: float = 0.1,
+        d_min: float = 0.0,
+        k0: float = 4.0,
+        k1: float = 4.0,
+        u_max: float | None = None,
+        mode: str = "norm",
+    ):
+        self.inner, self.field = nominal, field
+        self.margin, self.d_min, self.k0, self.k1 = margin, d_min, k0, k1
+        self.u_max, self.mode = u_max, mode
+        self.name = nominal.name + "+cbf"
+        self.terms = nominal.terms
+        self.infeasible = 0
+        self.calls = 0
+
+    def nominal(self, x, v, t=0.0):
+        return self.inner.control(x, v, t)
+
+    def control_terms(self, x, v, t=0.0):
+        return self.inner.control_terms(x, v, t)
+
+    def lyapunov(self, x, v):
+        return self.inner.lyapunov(x, v)
+
+    def barriers(self, x):
+        """Barrier values: obstacles ``(..., n, m)`` and pairs ``(..., n, n)`` (or None)."""
+        rel = x[..., :, None, :] - self.field.centers
+        h_obs = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
+        h_pair = None
+        if self.d_min > 0:
+            dx = x[..., :, None, :] - x[..., None, :, :]
+            h_pair = (dx * dx).sum(-1) - self.d_min**2
+        return h_obs, h_pair
+
+    def control(self, x, v, t=0.0):
+        u_nom = self.inner.control(x, v, t)
+        if x.ndim == 2:
+            return self._filter(x, v, u_nom)
+        flat_x = x.reshape((-1,) + x.shape[-2:])
+        flat_v = v.reshape(flat_x.shape)
+        flat_u = u_nom.reshape(flat_x.shape)
+        out = np.stack(
+            [self._filter(a, b, c) for a, b, c in zip(flat_x, flat_v, flat_u, strict=True)]
+        )
+        return out.reshape(x.shape)
+
+    def constraints(self, x, v):
+        """Rows ``G u <= h`` of the CBF conditions for one state ``(n, d)``."""
+        n, d = x.shape
+        rows, rhs = [], []
+        rel = x[:, None, :] - self.field.centers  # (n, m, d)
+        h = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
+        hdot = 2.0 * (rel * v[:, None, :]).sum(-1)
+        vv = (v * v).sum(-1)
+        for i in range(n):
+            for k in range(rel.shape[1]):
+                g = np.zeros(n * d)
+                # 2 rel·u_i >= -2|v_i|² - k1 ḣ - k0 h   <=>   -2 rel·u_i <= ...
+                g[i * d : (i + 1) * d] = -2.0 * rel[i, k]
+                rows.append(g)
+                rhs.append(2.0 * vv[i] + self.k1 * hdot[i, k] + self.k0 * h[i, k])
+        if self.d_min > 0:
+            for i in range(n):
+                for j in range(i + 1, n):
+                    dx, dv = x[i] - x[j], v[i] - v[j]
+                    hij = dx @ dx - self.d_min**2
+                    g = np.zeros(n * d)
+                    g[i * d : (i + 1) * d] = -2.0 * dx
+                    g[j * d : (j + 1) * d] = 2.0 * dx
+                    rows.append(g)
+                    rhs.append(2.0 * dv @ dv + self.k1 * 2.0 * dx @ dv + self.k0 * hij)
+        if not rows:
+            return np.zeros((0, n * d)), np.zeros(0)
+        return np.array(rows), np.array(rhs)
+
+    def _bounds(self, n, d):
+        if self.u_max is None:
+            return np.zeros((0, n * d)), np.zeros(0)
+        if self.mode == "norm" and d == 2:
+            ang = 2 * np.pi * np.arange(16) / 16
+            faces = np.column_stack([np.cos(ang), np.sin(ang)])
+            limit = self.u_max * np.cos(np.pi / 16)  # inscribed: vertices on the circle
+        else:
+            faces = np.vstack([np.eye(d), -np.eye(d)])
+            limit = self.u_max / (np.sqrt(d) if self.mode == "norm" else 1.0)
+        blocks = [np.kron(np.eye(n)[i : i + 1], faces) for i in range(n)]
+        return np.vstack(blocks), np.full(faces.shape[0] * n, limit)
+
+    def _filter(self, x, v, u_nom):
+        import qpsolvers
+
+        self.calls += 1
+        n, d = x.shape
+        G, h = self.constraints(x, v)
+        Gb, hb = self._bounds(n, d)
+        q = u_nom.ravel()
+        if (G @ q <= h).all() and (Gb @ q <= hb).all():
+            return u_nom
+        if G.shape[0] == 1 and Gb.shape[0] == 0:
+            g = G[0]  # one half-space: the projection is the closed-form answer
+            return (q - (g @ q - h[0]) / (g @ g) * g).reshape(n, d)
+        G_all, h_all = np.vstack([G, Gb]), np.concatenate([h, hb])
+        sol = qpsolvers.solve_qp(np.eye(n * d), -q, G_all, h_all, solver="quadprog")
+        if sol is None:
+            self.infeasible += 1
+            sol = self._relaxed(q, G, h, Gb, hb)
+        return sol.reshape(n, d)
+
+    def _relaxed(self, q, G, h, Gb, hb):
+        """Least-violating input: CBF rows softened by slacks penalised 1e6, bounds hard."""
+        import qpsolvers
+
+        m, nv = G.shape[0], q.size
+        P = np.diag(np.concatenate([np.ones(nv), np.full(m, 1e6)]))
+        qq = np.concatenate([-q, np.zeros(m)])
+        G1 = np.hstack([G, -np.eye(m)])  # G u - s <= h
+        G2 = np.hstack([np.zeros((m, nv)), -np.eye(m)])  # s >= 0
+        G3 = np.hstack([Gb, np.zeros((Gb.shape[0], m))])
+        sol = qpsolvers.solve_qp(
+            P, qq, np.vstack([G1, G2, G3]), np.concatenate([h, np.zeros(m), hb]), solver="quadprog"
+        )
+        return q.copy() if sol is None else sol[:nv]
