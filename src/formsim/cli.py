@@ -176,6 +176,90 @@ def reproduce(out):
     click.echo(f"report written to {path}")
 
 
+@cli.command()
+@click.argument("scenario", default="paper-b-tracking")
+@click.option(
+    "--protocols",
+    default="paper,linear-consensus,olfati-saber,paper+cbf",
+    show_default=True,
+    help="Comma-separated protocol names.",
+)
+@click.option(
+    "--out", "out", type=click.Path(file_okay=False), default="formsim-compare", show_default=True
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a scenario key for every protocol (repeatable).",
+)
+@click.option(
+    "--param",
+    "params",
+    multiple=True,
+    metavar="PROTOCOL.KEY=VALUE",
+    help="A per-protocol parameter, e.g. --param olfati-saber.d=3 or "
+    "--param cbf.margin=0.2 or --param paper.a=5 (repeatable).",
+)
+@click.option(
+    "--params-file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="A TOML file of per-protocol tables: [olfati-saber] d = 3.0 ...",
+)
+@click.option("--no-plots", is_flag=True)
+def compare(scenario, protocols, out, sets, params, params_file, no_plots):
+    """Run SCENARIO under several protocols and tabulate them on equal terms."""
+    from .compare import compare as run_compare
+    from .compare import parse_protocols, table_lines, write_comparison
+
+    names = parse_protocols(protocols)
+    sc = _load(scenario, sets)
+    per = _parse_params(params, params_file)
+
+    results = run_compare(sc, names, per, progress=lambda name: _progress(sc.time.t_final, name))
+    rows = write_comparison(results, Path(out), plots=not no_plots)
+    for line in table_lines(rows):
+        click.echo(line)
+    click.echo(f"written to {out}/compare.csv, compare.md")
+    sys.exit(EXIT_OK if all(r.status == "ok" for r in results.values()) else EXIT_EVENT)
+
+
+def _parse_params(items, path) -> dict:
+    from .scenario import PROTOCOL_OPTIONS
+
+    out: dict = {}
+    if path:
+        try:
+            data = tomllib.loads(Path(path).read_text("utf-8"))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise FormsimError("--params-file", f"cannot read {path}: {exc}") from None
+        for proto, table in data.items():
+            if not isinstance(table, dict):
+                raise FormsimError("--params-file", f"{proto} must be a table [{proto}]")
+            out.setdefault(proto, {}).update(table)
+    for key, value in _parse_sets(items).items():
+        proto, _, name = key.rpartition(".")
+        out.setdefault(proto, {})[name] = value
+    valid = {
+        "paper": {"a", "beta", "gamma", "kernel"},
+        **{k: set(v) for k, v in PROTOCOL_OPTIONS.items()},
+    }
+    for proto, table in out.items():
+        if proto not in valid:
+            raise FormsimError(
+                "--param", f"unknown protocol {proto!r}; use one of {', '.join(sorted(valid))}"
+            )
+        for name in table:
+            if name not in valid[proto]:
+                raise FormsimError(
+                    f"--param {proto}.{name}",
+                    f"unknown parameter; valid: {', '.join(sorted(valid[proto]))}",
+                )
+    return out
+
+
 def main(argv=None) -> None:
     """Entry point: run the CLI, mapping errors to exit codes without tracebacks."""
     try:

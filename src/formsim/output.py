@@ -111,6 +111,8 @@ def write_run(
         "lyapunov": result.lyapunov,
     }
     arrays.update({f"u_{k}": a for k, a in result.u_terms.items()})
+    if result.u_nominal is not None and not np.array_equal(result.u_nominal, result.u):
+        arrays["u_nominal"] = result.u_nominal
     tmp = out / "trajectory.tmp.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, npz)

@@ -37,7 +37,8 @@ PAPER_FIGURES = {
 }
 # What the paper's text and figure axes state (OCR of Section 5), for comparison.
 PAPER_SAYS = {
-    3: "positions grow to about 100 m within 30 s; the text says consensus is achieved",
+    3: "the position axis runs to about 100 (as far as the OCR shows); the text says "
+    "consensus is achieved",
     4: "velocities reach consensus",
     5: "the four agents hold the square of side 4",
     6: "h12, h23, h34, h41 settle at h_ij = 4 (axis 0.5-4.5 m)",
@@ -187,6 +188,10 @@ def _render(results: dict, long) -> str:
         L += [f"**V(t)** (not in the paper): ![V(t) for {name}]({name}/lyapunov.png)", ""]
 
     rd = ev["ring_dist"]
+    obs_b = rb.scenario.obstacles
+    c0 = rb.scenario.positions.mean(axis=0)
+    far = [float(np.linalg.norm(o.center - c0)) for o in obs_b]
+    gaps = ", ".join(f"{o.detection_radius - o.radius:g}" for o in obs_b)
     pairs = ", ".join(f"({i},{j})" for i, j in ev["ring"])
 
     def row(tk):
@@ -230,16 +235,20 @@ def _render(results: dict, long) -> str:
         f"**The group moves although the printed velocities sum to zero.** The mean "
         f"velocity goes from {_fmt(ev['mean_v_initial'])} to "
         f"{_fmt(ev['mean_v_final'])} m/s. On a directed graph the velocity law does not "
-        "conserve the mean: Σ_i Σ_j a_ij Ψ(v_i − v_j) ≠ 0 when A ≠ Aᵀ. The paper's "
-        "Figure 3 shows positions up to about 100 m; formsim's agents end at most "
+        "conserve the mean: for a symmetric A the terms of Σ_i Σ_j a_ij Ψ(v_i − v_j) cancel "
+        "in pairs because Ψ is odd, and for a linear law a balanced graph would do, but "
+        "on the directed ring with the nonlinear Ψ they do not cancel. The paper's "
+        "Figure 3 axis runs to about 100; formsim's agents end at most "
         f"{np.abs(ra.x[-1]).max():.0f} m from the origin.",
         "",
-        f"**Example B never meets its obstacles.** The obstacles lie 26–60 m away and the "
+        f"**Example B never meets its obstacles.** The obstacle centres lie "
+        f"{min(far):.0f}–{max(far):.0f} m from the group's starting centroid and the "
         f"group, split in two, passes none of them within its detection radius: the "
         f"minimum clearances δ − r are {_fmt(rb.metrics['min_obstacle_clearance'])} m, all "
-        "larger than R − r (3, 1.5, 2 m). The obstacle term is therefore zero throughout, "
-        "and Example B is identical to Example A (final states equal to "
-        f"{np.abs(ra.x[-1] - rb.x[-1]).max():.1e} m). C3 holds trivially and C4 is untested. "
+        f"larger than R − r ({gaps} m). The obstacle term is therefore zero throughout, "
+        "and Example B is identical to Example A (largest difference of the final "
+        f"positions: {np.abs(ra.x[-1] - rb.x[-1]).max():.1e} m). C3 holds trivially and C4 "
+        "is untested. "
         "The paper's Figure 10, in which the agents bypass the obstacles, cannot come from "
         "the printed data and laws: the paper names no reference trajectory that would "
         "carry the group there.",
@@ -260,7 +269,7 @@ def _render(results: dict, long) -> str:
         "",
         f"- status `{rt.status}`; minimum clearances "
         f"{_fmt(rt.metrics['min_obstacle_clearance'])} m, each below its R − r "
-        "(3, 1.5, 2 m): the formation enters all three detection zones and never collides;",
+        f"({gaps} m): the formation enters all three detection zones and never collides;",
         f"- final formation error {rt.metrics['formation_error']:.3g} m, convergence time "
         f"{_fmt(rt.metrics['convergence_time'], 's')};",
         f"- C4: {rt.metrics['claims']['C4']['note']}: "

@@ -57,6 +57,9 @@ class Result:
     event : EventInfo or None
     stats : dict
         Solver counters: ``nfev``, ``nsteps``, ``nrejected``, ``method``, ``wall_time``.
+    u_nominal : ndarray, shape (T, n, d)
+        The protocol's input before actuator saturation or the CBF filter (the sum of
+        ``u_terms``); equal to ``u`` when neither applies.
     """
 
     scenario: object
@@ -71,6 +74,7 @@ class Result:
     metrics: dict
     event: EventInfo | None = None
     stats: dict = field(default_factory=dict)
+    u_nominal: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:

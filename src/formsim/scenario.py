@@ -254,6 +254,18 @@ class Scenario:
         v.setflags(write=False)
         return replace(self, positions=x, velocities=v)
 
+    def replace_protocol(self, name: str, **options) -> Scenario:
+        """A copy run under another protocol, e.g. ``replace_protocol("paper+cbf")``.
+
+        ``options`` are per-protocol tables: ``olfati_saber={"d": 3.0}``, ``cbf={...}``.
+        """
+        d = self.to_dict()
+        d["protocol"]["name"] = name
+        for key, table in options.items():
+            key = key.replace("_", "-")
+            d["protocol"][key] = {**d["protocol"].get(key, {}), **table}
+        return scenario_from_dict(d)
+
     def with_time(self, **changes) -> Scenario:
         """A copy with ``[time]`` fields replaced, e.g. ``with_time(rtol=1e-10)``."""
         return replace(self, time=_time_from_dict({**self.time.__dict__, **changes}, ""))

@@ -14,10 +14,16 @@ from .metrics import compute_metrics
 from .obstacles import ObstacleField
 from .potentials import get_kernel
 from .protocols import (
+    CBFFilter,
     FormationTerm,
+    LinearConsensusTerm,
     ObstacleAvoidanceTerm,
+    OlfatiSaberTerm,
     PaperProtocol,
+    Protocol,
     ReferenceVelocityTerm,
+    Saturated,
+    SumProtocol,
     VelocityConsensusTerm,
 )
 from .results import BatchResult, EventInfo, Result
@@ -28,8 +34,106 @@ __all__ = ["build_protocol", "ClosedLoop", "simulate", "simulate_batch"]
 _TIME_OPTIONS = ("t_final", "dt", "method", "rtol", "atol", "max_steps")
 
 
-def build_protocol(scenario: Scenario) -> PaperProtocol:
-    """The scenario's control law, Wang & Li 2020 eq. (16) (plus its reference term)."""
+def build_protocol(scenario: Scenario) -> Protocol:
+    """The scenario's control law: ``[protocol] name``, then saturation or the CBF filter.
+
+    ``"paper"`` is Wang & Li 2020, eq. (16) (with the reference term if given);
+    ``"linear-consensus"`` adds the paper's obstacle (and reference) terms;
+    ``"olfati-saber"`` is Algorithm 3 with its own β- and γ-terms. Every protocol
+    carries the paper's ``V`` (eq. 17) so that all are measured the same way.
+    """
+    paper = build_paper_protocol(scenario)
+    p = scenario.protocol
+    if p.base == "paper":
+        nominal = paper
+    elif p.base == "linear-consensus":
+        term = LinearConsensusTerm(
+            scenario.graph.adjacency,
+            _aligned_offsets(scenario),
+            p.option("linear-consensus", "k_p"),
+            p.option("linear-consensus", "k_v"),
+        )
+        extra = (paper.reference,) if paper.reference is not None else ()
+        nominal = SumProtocol("linear-consensus", (term, paper.obstacle, *extra), paper)
+    else:
+        nominal = SumProtocol("olfati-saber", (_olfati_saber(scenario, paper),), paper)
+    act = scenario.actuator
+    if p.cbf:
+        d_min = p.option("cbf", "d_min")
+        d_min = scenario.collision_distance if d_min is None else d_min
+        field = ObstacleField(scenario.obstacles, scenario.dim)
+        return CBFFilter(
+            nominal,
+            field,
+            margin=p.option("cbf", "margin"),
+            d_min=d_min,
+            k0=p.option("cbf", "k0"),
+            k1=p.option("cbf", "k1"),
+            u_max=act.u_max,
+            mode=act.saturation,
+        )
+    if act.u_max is not None:
+        return Saturated(nominal, act.u_max, act.saturation)
+    return nominal
+
+
+def _aligned_offsets(scenario: Scenario) -> np.ndarray:
+    """Formation offsets ``p`` for displacement-based laws, rotated to the initial state.
+
+    ``h`` fixes a shape only up to rotation and reflection; a displacement law needs
+    one realisation. The fairest is the one closest to where the agents start: the
+    orthogonal Procrustes fit of the formation's points to the initial positions.
+    """
+    from scipy.linalg import orthogonal_procrustes
+
+    p = scenario.formation.points - scenario.formation.points.mean(axis=0)
+    x0 = scenario.positions - scenario.positions.mean(axis=0)
+    rot, _ = orthogonal_procrustes(p, x0)
+    return p @ rot
+
+
+def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
+    p = scenario.protocol
+    opts = {
+        k: p.option("olfati-saber", k)
+        for k in (
+            "ratio",
+            "beta_ratio",
+            "eps",
+            "a",
+            "b",
+            "h_alpha",
+            "h_beta",
+            "c1_alpha",
+            "c1_beta",
+            "c1_gamma",
+            "c2_alpha",
+            "c2_beta",
+            "c2_gamma",
+        )
+    }
+    d = p.option("olfati-saber", "d")
+    if d is None:  # the lattice spacing: the formation's nearest-neighbour distance
+        h = scenario.formation.distances
+        d = float(h[h > 0].min()) if scenario.n > 1 else 1.0
+    c0 = scenario.positions.mean(axis=0)
+    ref = paper.reference
+    v0 = scenario.velocities.mean(axis=0)
+
+    def leader(t):
+        # γ-agent: starts at the initial centroid and moves with v_ref(t) (or the mean
+        # initial velocity when the scenario has no reference).
+        t = np.asarray(t, dtype=float)
+        if ref is None:
+            return c0 + t[..., None] * v0, np.broadcast_to(v0, t.shape + v0.shape)
+        return c0 + ref.reference_displacement(t), ref.reference_velocity(t)
+
+    field = ObstacleField(scenario.obstacles, scenario.dim)
+    return OlfatiSaberTerm(d, field, leader, **opts)
+
+
+def build_paper_protocol(scenario: Scenario) -> PaperProtocol:
+    """Wang & Li 2020 eq. (16) for the scenario (plus its reference term)."""
     p = scenario.protocol
     a = scenario.graph.adjacency
     weights = np.ones_like(a) if scenario.pairs == "all" else a
@@ -44,6 +148,9 @@ def build_protocol(scenario: Scenario) -> PaperProtocol:
         ref = scenario.reference
         reference = ReferenceVelocityTerm(ref.gain, ref.velocity, mask, ref.times)
     return PaperProtocol(formation, velocity, obstacle, reference)
+
+
+__all__ += ["build_paper_protocol"]
 
 
 class ClosedLoop:
@@ -225,12 +332,21 @@ def simulate(
         message = f"diverged after t={t_last:.6f} s: {sol.message}; {why}"
     protocol = loop.protocol
     u_terms = protocol.control_terms(x, v, sol.t)
-    u = sum(u_terms.values())
+    u_nominal = sum(u_terms.values())
+    cbf = isinstance(protocol, CBFFilter)
+    if cbf:
+        during = protocol.infeasible
+        protocol.infeasible = 0
+    filtered = cbf or isinstance(protocol, Saturated)
+    u = protocol.control(x, v, sol.t) if filtered else u_nominal
     lyap = protocol.lyapunov(x, v)
-    for arr in (u, lyap, *u_terms.values()):
+    for arr in (u, u_nominal, lyap, *u_terms.values()):
         if not np.isfinite(arr).all():  # pragma: no cover - guarded by the events
             raise FloatingPointError("non-finite control in a stored sample; please report")
     metrics = compute_metrics(scenario, sol.t, x, v, u, lyap, status, event)
+    if cbf:
+        metrics["cbf_infeasible_evaluations"] = int(during)
+        metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
     stats = {
         "method": tc.method,
         "nfev": sol.nfev,
@@ -238,7 +354,9 @@ def simulate(
         "nrejected": sol.nrejected,
         "wall_time": wall,
     }
-    return Result(scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event, stats)
+    return Result(
+        scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event, stats, u_nominal
+    )
 
 
 def simulate_batch(
@@ -334,6 +452,7 @@ def _subsample(r: Result, every: int) -> Result:
         x=r.x[sl],
         v=r.v[sl],
         u=r.u[sl],
+        u_nominal=r.u_nominal[sl],
         u_terms={k: a[sl] for k, a in r.u_terms.items()},
         lyapunov=r.lyapunov[sl],
     )

@@ -165,6 +165,25 @@ class ReferenceVelocityTerm(Term):
         ]
         return np.stack(cols, axis=-1)
 
+    def reference_displacement(self, t) -> np.ndarray:
+        """``∫_0^t v_ref(τ) dτ``, shape ``t.shape + (d,)`` (exact for the schedule)."""
+        t = np.asarray(t, dtype=float)
+        if self.times is None:
+            return t[..., None] * self.velocity
+        tk, vk = self.times, self.velocity
+        # Knots with t = 0 prepended (v_ref is constant before the first knot).
+        if tk[0] > 0:
+            tk, vk = np.concatenate([[0.0], tk]), np.vstack([vk[:1], vk])
+        seg = np.diff(tk)[:, None] * 0.5 * (vk[1:] + vk[:-1])
+        cum = np.vstack([np.zeros((1, vk.shape[1])), np.cumsum(seg, axis=0)])
+        k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
+        tau = (t - tk[k])[..., None]
+        slope = np.zeros_like(vk)
+        slope[:-1] = np.diff(vk, axis=0) / np.diff(tk)[:, None]
+        out = cum[k] + vk[k] * tau + 0.5 * slope[k] * tau**2
+        before = (t < tk[0])[..., None]
+        return np.where(before, t[..., None] * vk[0], out)
+
     def __call__(self, x, v, t=0.0):
         vref = self.reference_velocity(t)[..., None, :]
         return -self.gain * (v - vref) * self.mask[:, None]
