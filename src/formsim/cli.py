@@ -260,6 +260,15 @@ def _parse_params(items, path) -> dict:
     return out
 
 
+def _register_commands() -> None:
+    from .sweep_cli import sweep
+
+    cli.add_command(sweep)
+
+
+_register_commands()
+
+
 def main(argv=None) -> None:
     """Entry point: run the CLI, mapping errors to exit codes without tracebacks."""
     try:
