@@ -54,6 +54,8 @@ class FormationTerm(Term):
         # keeps 0/0 out of the arithmetic without a per-call mask copy.
         self._h = np.where(self._off, distances, 1.0)
         self.weights = np.where(self._off, weights, 0.0)
+        self._pair = self.weights != 0
+        self._sparse = not self._pair[self._off].all()
 
     def _s(self, x):
         diff, s = _pair_diff(x)
@@ -63,6 +65,9 @@ class FormationTerm(Term):
         diff, s = self._s(x)
         with np.errstate(divide="ignore", invalid="ignore"):
             coef = (2.0 * self.a) * self.weights * self.kernel.ds(s, self._h)
+        if self._sparse:
+            # Pairs that do not interact stay out even where φ' is infinite (0·∞).
+            coef = np.where(self._pair, coef, 0.0)
         return -np.einsum("...ij,...ijk->...ik", coef, diff)
 
     def potential(self, x):
@@ -70,6 +75,8 @@ class FormationTerm(Term):
         _, s = self._s(x)
         with np.errstate(divide="ignore", invalid="ignore"):
             theta = self.a * self.weights * self.kernel.value(s, self._h)
+        if self._sparse:
+            theta = np.where(self._pair, theta, 0.0)
         return 0.5 * theta.sum(axis=(-1, -2))
 
 
