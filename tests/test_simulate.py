@@ -543,10 +543,14 @@ def test_convergence_time_reported_when_formation_is_reached():
 def test_simulate_options_and_progress():
     sc = load_scenario("paper-a")
     seen = []
-    r = fs.simulate(sc, t_final=0.5, dt=0.1, progress=seen.append)
+    r = fs.simulate(sc, t_final=0.5, dt=0.1, progress=seen.append, backend="numpy")
     assert np.allclose(r.t, [0, 0.1, 0.2, 0.3, 0.4, 0.5]) and r.x.shape == (6, 4, 2)
     assert seen and seen[-1] == 0.5 and all(b > a for a, b in zip(seen, seen[1:], strict=False))
     assert r.stats["nsteps"] == len(seen) and r.stats["nfev"] > 0
+    # The compiled loop reports once, at the end.
+    seen.clear()
+    fs.simulate(sc, t_final=0.5, dt=0.1, progress=seen.append, backend="numba")
+    assert seen == [0.5]
     with pytest.raises(FormsimError, match=r"^rtoll.*unknown option"):
         fs.simulate(sc, rtoll=1e-3)
     with pytest.raises(FormsimError, match=r"^time\.dt.*must be positive"):

@@ -84,7 +84,14 @@ class Formation:
         if len(close):
             i, j = close[0]
             raise FormsimError(field, f"points {i} and {j} coincide; template points must differ")
-        return cls(h, p.shape[1], field=field)
+        # Points realise their own distances: no realisability test is needed, and the
+        # template itself (centred) is the realisation.
+        obj = cls.__new__(cls)
+        h.setflags(write=False)
+        pts = p - p.mean(axis=0)
+        pts.setflags(write=False)
+        obj.distances, obj.dim, obj._points = h, int(p.shape[1]), pts
+        return obj
 
     @classmethod
     def shape(

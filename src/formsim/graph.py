@@ -150,17 +150,25 @@ class Graph:
 
     @cached_property
     def roots(self) -> tuple[int, ...]:
-        """Agents from which information reaches every agent (roots of spanning trees)."""
-        # reach[j, i]: information flows from j to i along edges j -> i (a_ij > 0).
-        flow = (self.adjacency.T > 0).astype(np.int64)
-        reach = np.eye(self.n, dtype=bool) | (flow > 0)
-        # Transitive closure by repeated squaring: O(n^3 log n), fine for n <= ~2000.
-        while True:
-            nxt = reach | ((reach.astype(np.int64) @ reach.astype(np.int64)) > 0)
-            if (nxt == reach).all():
-                break
-            reach = nxt
-        return tuple(int(j) for j in np.flatnonzero(reach.all(axis=1)))
+        """Agents from which information reaches every agent (roots of spanning trees).
+
+        Information flows ``j -> i`` where ``a_ij > 0``. Roots exist iff the
+        condensation into strongly connected components has exactly one source
+        component; its members are the roots.
+        """
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        flow = csr_matrix(self.adjacency.T > 0)  # flow[j, i]: j sends to i
+        n_comp, label = connected_components(flow, directed=True, connection="strong")
+        src, dst = flow.nonzero()
+        receives = np.zeros(n_comp, dtype=bool)
+        cross = label[src] != label[dst]
+        receives[label[dst][cross]] = True
+        sources = np.flatnonzero(~receives)
+        if sources.size != 1:
+            return ()
+        return tuple(int(i) for i in np.flatnonzero(label == sources[0]))
 
     @property
     def has_spanning_tree(self) -> bool:

@@ -269,8 +269,44 @@ def _time_options(scenario: Scenario, options: dict) -> Scenario:
     return scenario.with_time(**options) if options else scenario
 
 
+BACKENDS = ("auto", "numba", "numpy")
+
+
+def compiled_supported(scenario: Scenario) -> str | None:
+    """``None`` if the numba backend runs this scenario, else the reason it cannot."""
+    p = scenario.protocol
+    if p.name != "paper":
+        return f"protocol {p.name!r} (only 'paper' is compiled)"
+    if scenario.actuator.u_max is not None:
+        return "actuator saturation"
+    if not isinstance(p.kernel, str):
+        return "a user kernel"
+    if scenario.time.method not in ("rk4", "dopri5"):
+        return f"method {scenario.time.method!r} (only rk4 and dopri5 are compiled)"
+    return None
+
+
+def _backend(scenario: Scenario, backend: str) -> str:
+    if backend not in BACKENDS:
+        raise FormsimError("backend", f"({backend!r}) must be one of {', '.join(BACKENDS)}")
+    if backend == "numpy":
+        return "numpy"
+    why = compiled_supported(scenario)
+    if why is None:
+        return "numba"
+    if backend == "numba":
+        raise FormsimError(
+            "backend", f"the numba backend does not support {why}; use backend='numpy' or 'auto'"
+        )
+    return "numpy"
+
+
 def simulate(
-    scenario: Scenario, *, progress: Callable[[float], None] | None = None, **options
+    scenario: Scenario,
+    *,
+    backend: str = "auto",
+    progress: Callable[[float], None] | None = None,
+    **options,
 ) -> Result:
     """Simulate one scenario.
 
@@ -278,8 +314,14 @@ def simulate(
     ----------
     scenario
         From :func:`formsim.load_scenario` or built directly.
+    backend : {"auto", "numba", "numpy"}
+        ``"numba"``: the compiled right-hand side and integrator loop; ``"numpy"``: the
+        readable reference; ``"auto"`` (default): numba where it applies (the paper
+        protocol without saturation, methods rk4 and dopri5), else numpy. Both give
+        the same result to rounding (tested to 1e-10).
     progress
-        Called with the simulated time after every accepted step.
+        Called with the simulated time after every accepted step (numpy backend; the
+        compiled loop reports once, at the end).
     **options
         Overrides of the ``[time]`` table: ``t_final``, ``dt``, ``method``,
         ``rtol``, ``atol``, ``max_steps``.
@@ -293,24 +335,40 @@ def simulate(
         ``result.event`` holds the event state. Nothing stored is NaN or inf.
     """
     scenario = _time_options(scenario, options)
+    engine = _backend(scenario, backend)
     tc = scenario.time
     loop = ClosedLoop(scenario)
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = loop.pack(scenario.positions, scenario.velocities)
     start = _time.perf_counter()
-    sol = solve(
-        loop,
-        t_eval,
-        y0,
-        tc.method,
-        rtol=tc.rtol,
-        atol=tc.atol,
-        dt=tc.dt,
-        events=loop.events(),
-        max_steps=tc.max_steps,
-        progress=progress,
-    )
+    if engine == "numba":
+        from ._compiled import solve_compiled
+
+        sol = solve_compiled(
+            scenario, t_eval, y0, tc.method, tc.rtol, tc.atol, tc.dt, tc.max_steps, loop=loop
+        )
+        if progress is not None:
+            progress(float(sol.t[-1]))
+    else:
+        sol = solve(
+            loop,
+            t_eval,
+            y0,
+            tc.method,
+            rtol=tc.rtol,
+            atol=tc.atol,
+            dt=tc.dt,
+            events=loop.events(),
+            max_steps=tc.max_steps,
+            progress=progress,
+        )
     wall = _time.perf_counter() - start
+    return _package(scenario, loop, sol, wall, engine)
+
+
+def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str) -> Result:
+    """Turn a :class:`~formsim.integrate.Solution` into a :class:`Result` with metrics."""
+    tc = scenario.time
     x, v = loop.unpack(sol.y)
     event, status, message = None, "ok", "reached t_final"
     if sol.status == "event":
@@ -349,6 +407,7 @@ def simulate(
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
     stats = {
         "method": tc.method,
+        "backend": engine,
         "nfev": sol.nfev,
         "nsteps": sol.nsteps,
         "nrejected": sol.nrejected,
@@ -360,7 +419,15 @@ def simulate(
 
 
 def simulate_batch(
-    scenario: Scenario, x0, v0, *, store: str = "final", every: int = 1, **options
+    scenario: Scenario,
+    x0,
+    v0,
+    *,
+    store: str = "final",
+    every: int = 1,
+    backend: str = "auto",
+    block: int = 256,
+    **options,
 ) -> BatchResult:
     """Simulate one scenario from ``B`` initial states.
 
@@ -373,6 +440,10 @@ def simulate_batch(
         Keep only final states and metrics (default), or full results too.
     every : int
         With ``store="trajectory"``, keep every ``every``-th sample.
+    backend : {"auto", "numba", "numpy"}
+        As for :func:`simulate`; with numba the runs share the cores (threads over runs).
+    block : int
+        Runs integrated together before their metrics are computed (bounds memory).
     **options
         As for :func:`simulate`.
 
@@ -397,8 +468,49 @@ def simulate_batch(
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise FormsimError("every", f"({every!r}) must be a positive integer")
     scenario = _time_options(scenario, options)
-    results = [simulate(scenario.with_state(x0[b], v0[b])) for b in range(x0.shape[0])]
+    engine = _backend(scenario, backend)
+    runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
+    if engine == "numpy":
+        results = [simulate(sc, backend="numpy") for sc in runs]
+    else:
+        results = _batch_compiled(scenario, runs, x0, v0, block)
     return _collect(results, store, every)
+
+
+def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int) -> list[Result]:
+    """The batch on numba threads (``prange`` over runs), packaged run by run.
+
+    Each run keeps its own step-size control, so a run's result does not depend on
+    the batch it is in; full trajectories are needed for the metrics, so the batch
+    goes in blocks of ``block`` runs to bound memory.
+    """
+    from ._compiled import solve_batch_compiled
+
+    tc = scenario.time
+    t_eval = output_grid(tc.t_final, tc.dt)
+    y0 = np.concatenate([x0.reshape(len(runs), -1), v0.reshape(len(runs), -1)], axis=1)
+    results = []
+    for lo in range(0, len(runs), block):
+        start = _time.perf_counter()
+        bs = solve_batch_compiled(
+            scenario,
+            t_eval,
+            y0[lo : lo + block],
+            tc.method,
+            tc.rtol,
+            tc.atol,
+            tc.dt,
+            tc.max_steps,
+            keep_every=1,
+        )
+        wall = (_time.perf_counter() - start) / bs.y_final.shape[0]
+        for k in range(bs.y_final.shape[0]):
+            loop = ClosedLoop(runs[lo + k])
+            nonfinite = bs.last_nonfinite(k)
+            if nonfinite is not None:
+                loop.last_nonfinite = nonfinite
+            results.append(_package(runs[lo + k], loop, bs.solution(k), wall, "numba"))
+    return results
 
 
 def _collect(results: list[Result], store: str, every: int) -> BatchResult:

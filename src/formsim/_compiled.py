@@ -1,0 +1,1537 @@
+"""Compiled (numba) backend: the paper protocol (eq. 16) fused with RK4 / DP5(4) loops.
+
+This module reproduces the readable numpy reference step for step:
+:mod:`formsim.protocols.terms` (the right-hand side), :mod:`formsim.integrate.rk` (the
+steppers, their error control and dense output) and :func:`formsim.integrate.solve`
+(output sampling, events with their rate-bound scan and Brent refinement, events on the
+chord of a failed fixed step, failures). Entry points: :func:`params_from_scenario`,
+:func:`rhs`, :func:`solve_compiled`, :func:`solve_batch_compiled`.
+
+Layout and summation order
+--------------------------
+The flat state is ``y = [x.ravel(), v.ravel()]`` as in :class:`formsim.simulate.ClosedLoop`.
+For every agent ``i`` the formation sum runs over ``j = 0..n-1`` in order, and the
+velocity and obstacle sums likewise; the terms are added as ``((u^x + u^v) + u^o) + u^r``
+like :meth:`Protocol.control`. The numpy reference sums through ``einsum``/BLAS (whose
+order and use of FMA are their own) and raises to powers through SVML, so the two
+agree to a few ulp per call (about 1e-16 relative), not bit for bit.
+
+The all-pairs formation loop has ``j`` outside and ``i`` inside, over positions stored
+as ``X[k, i]`` (structure of arrays) and the transposed matrices ``hT[j, i] = h_ij``:
+the inner loop is then stride-1 and reduction-free, which LLVM vectorises without
+``fastmath``, and every ``F[k, i]`` still accumulates over ``j`` in order. Splitting the
+``i`` range into chunks handed to threads (``prange``) therefore gives bit-identical
+results.
+
+Vectorisation, checked with ``_rhs_ws.inspect_asm(sig)`` (numba 0.68, LLVM 20, this
+AVX-512 Xeon): the d = 2 and d = 3 pair loops compile to packed ``vsubpd``/``vmulpd``/
+``vaddpd``/``vdivpd`` on ``ymm`` registers, 4 pairs per instruction (``vsqrtpd`` too for
+the log-inverse kernel); LLVM prefers 256-bit vectors on this CPU, so no ``zmm``. With
+numba's default ``error_model="python"`` the division-by-zero check keeps them scalar.
+
+Compile cost and call overhead
+------------------------------
+Every numba dispatcher re-optimises the LLVM of everything it calls, and
+``inline="always"`` is costly in numba's own typing, so both are used sparingly: the
+right-hand side is one dispatcher (:func:`_rhs_ws`, its three blocks inlined), the
+integration loop another (:func:`_run`), and :func:`_solve_one` wraps the allocations.
+The kernels allocate nothing and are compiled without reference counting (``_HOT``). The
+threaded right-hand side is only compiled when first used: :func:`_fun` branches on
+``nch is None``, which numba prunes at compile time. Nothing is a first-class function
+(the kernel is an integer code, branched on outside the inner loops) and nothing is
+recursive (numba cannot cache it). Cold cache on this machine: about 2 s for
+:func:`rhs`, 16 s for the first :func:`solve_compiled`, 9 s more for the batch, 14 s
+more for the threaded path; a warm cache loads in well under a second.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from .integrate.events import EventRecord
+from .integrate.rk import RK4, DormandPrince
+
+__all__ = [
+    "CompiledParams",
+    "params_from_scenario",
+    "rhs",
+    "solve_compiled",
+    "solve_batch_compiled",
+    "BatchSolution",
+    "PARALLEL_MIN_AGENTS",
+    "STATUS_NAMES",
+]
+
+_JIT = {"cache": True, "error_model": "numpy"}  # fastmath stays off: results must not drift
+# Kernels that allocate nothing run without numba's reference counting: with it, every
+# array reached through ``p`` or ``ws`` costs an atomic incref/decref pair per call that
+# numba's pruning pass does not always remove (about 0.6 us per right-hand side at n=4).
+_HOT = {**_JIT, "_nrt": False}
+
+#: Single runs with at least this many agents evaluate the right-hand side with threads.
+PARALLEL_MIN_AGENTS = 256
+
+METHOD_CODES = {"rk4": 0, "dopri5": 1}
+
+# status codes of the compiled driver
+OK, EVENT_OBSTACLE, EVENT_AGENTS = 0, 1, 2
+FAIL_FIXED, FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_NONFINITE, FAIL_ENDED, FAIL_INIT = range(3, 9)
+STATUS_NAMES = {
+    OK: "ok",
+    EVENT_OBSTACLE: "event",
+    EVENT_AGENTS: "event",
+    FAIL_FIXED: "failed",
+    FAIL_UNDERFLOW: "failed",
+    FAIL_MAXSTEPS: "failed",
+    FAIL_NONFINITE: "failed",
+    FAIL_ENDED: "failed",
+    FAIL_INIT: "failed",
+}
+
+# slots of the integer / float info vectors filled by the core
+I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF = range(10)
+F_EVT, F_A, F_B, F_NFT = range(4)
+_NI, _NF = 10, 4
+
+_SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
+_PROBES = np.array([0.25, 0.5, 0.75])  # the driver's _EVENT_PROBES
+_RK4_A = np.ascontiguousarray(RK4.A, dtype=np.float64)
+_RK4_B = np.ascontiguousarray(RK4.B, dtype=np.float64)
+_RK4_C = np.ascontiguousarray(RK4.C, dtype=np.float64)
+_DP_A = np.ascontiguousarray(DormandPrince.A, dtype=np.float64)
+_DP_B = np.ascontiguousarray(DormandPrince.B, dtype=np.float64)
+_DP_C = np.ascontiguousarray(DormandPrince.C, dtype=np.float64)
+_DP_E = np.ascontiguousarray(DormandPrince.E, dtype=np.float64)
+_DP_P = np.ascontiguousarray(DormandPrince.P, dtype=np.float64)
+_DP_EXPONENT = -1.0 / (DormandPrince.error_order + 1)
+_DP_INIT_EXPONENT = 1.0 / (DormandPrince.order + 1)
+_EPS4 = 4 * np.finfo(float).eps
+
+
+class CompiledParams(NamedTuple):
+    """The paper protocol of one scenario as plain arrays and scalars.
+
+    The first block mirrors the scenario; the second holds derived arrays in the
+    layouts the kernels read: ``awT[j, i] = 2 a w_ij`` (one row of ``2a`` for
+    pairs="all"), ``hT[j, i] = h_ij`` with 1 on the diagonal, the adjacency in CSR form
+    (``adj_ptr``, ``adj_idx``, ``adj_val``), obstacle constants, and the reference
+    schedule (``ref_times`` empty for a constant ``ref_velocity[0]``).
+    """
+
+    n: int
+    d: int
+    a: float
+    kernel: int
+    h: np.ndarray
+    weights: np.ndarray
+    adjacency: np.ndarray
+    beta: float
+    centers: np.ndarray
+    radius: np.ndarray
+    detection_radius: np.ndarray
+    gamma: float
+    ref_gain: float
+    ref_velocity: np.ndarray
+    ref_times: np.ndarray
+    ref_mask: np.ndarray
+    collision_distance: float
+    # derived
+    uniform: bool
+    c2a: float
+    awT: np.ndarray
+    hT: np.ndarray
+    adj_ptr: np.ndarray
+    adj_idx: np.ndarray
+    adj_val: np.ndarray
+    obs_r2: np.ndarray
+    obs_R2: np.ndarray
+    obs_c: np.ndarray
+    has_obstacle_event: bool
+    has_agent_event: bool
+
+
+def _f64(a, shape=None) -> np.ndarray:
+    out = np.array(a, dtype=np.float64, order="C", copy=True)
+    return np.ascontiguousarray(out.reshape(shape)) if shape is not None else out
+
+
+def params_from_scenario(scenario) -> CompiledParams:
+    """:class:`CompiledParams` for ``scenario`` (the paper protocol, eq. 16).
+
+    Raises
+    ------
+    NotImplementedError
+        For anything the compiled backend does not cover, so that the caller falls
+        back to numpy: a protocol other than plain ``paper`` (rivals, ``+cbf``),
+        actuator saturation, or a kernel other than ``log-inverse-square`` and
+        ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
+    """
+    from .potentials import LogInverse, LogInverseSquare, get_kernel
+
+    p = scenario.protocol
+    if p.name != "paper":
+        raise NotImplementedError(f"compiled backend: protocol {p.name!r} is not compiled")
+    act = getattr(scenario, "actuator", None)
+    if act is not None and act.u_max is not None:
+        raise NotImplementedError("compiled backend: actuator saturation is not compiled")
+    kernel = get_kernel(p.kernel)
+    if type(kernel) is LogInverseSquare:
+        code = 0
+    elif type(kernel) is LogInverse:
+        code = 1
+    else:
+        raise NotImplementedError(f"compiled backend: kernel {kernel!r} is not compiled")
+    n, d = int(scenario.n), int(scenario.dim)
+    off = ~np.eye(n, dtype=bool)
+    adj = _f64(scenario.graph.adjacency)
+    uniform = scenario.pairs == "all"
+    weights = np.where(off, np.ones_like(adj) if uniform else adj, 0.0)
+    h = _f64(scenario.formation.distances)
+    a = float(p.a)
+    c2a = 2.0 * a
+    # as FormationTerm: h = 1 on the diagonal; coefficient (2a) * w_ij
+    hT = np.ascontiguousarray(np.where(off, h, 1.0).T)
+    if uniform:  # every w_ij = 1: one row of (2a) * 1, read for every j
+        awT = np.full((1, n), c2a * 1.0)
+    else:
+        awT = np.ascontiguousarray((c2a * weights).T)
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    cols = []
+    for i in range(n):
+        js = np.flatnonzero(adj[i] != 0.0)
+        cols.append(js)
+        ptr[i + 1] = ptr[i] + js.size
+    adj_idx = np.ascontiguousarray(np.concatenate(cols), dtype=np.int64)
+    adj_val = _f64(adj[np.repeat(np.arange(n), np.diff(ptr)), adj_idx])
+    obs = scenario.obstacles
+    m = len(obs)
+    centers = _f64([o.center for o in obs], (m, d))
+    radius = _f64([o.radius for o in obs], (m,))
+    big_r = _f64([o.detection_radius for o in obs], (m,))
+    gamma = float(p.gamma)
+    r2, big_r2 = radius * radius, big_r * big_r
+    obs_c = _f64((-2.0 * gamma) * (big_r2 - r2), (m,))
+    ref = scenario.reference
+    mask = np.zeros(n, dtype=np.bool_)
+    times = np.zeros(0)
+    if ref is not None:
+        mask[list(ref.agents)] = True
+        gain = float(ref.gain)
+        if getattr(ref, "times", None) is not None:
+            times = _f64(ref.times)
+            vref = _f64(ref.velocity, (times.size, d))
+        else:
+            vref = _f64(ref.velocity, (1, d))
+    else:
+        gain, vref = 0.0, np.zeros((1, d))
+    dmin = float(scenario.collision_distance)
+    return CompiledParams(
+        n, d, a, code, h, _f64(weights), adj, float(p.beta), centers, radius, big_r, gamma,
+        gain, vref, times, mask, dmin,
+        bool(uniform), c2a, awT, hT, ptr, adj_idx, adj_val, _f64(r2), _f64(big_r2), obs_c,
+        m > 0, bool(dmin > 0 and n > 1),
+    )
+
+
+# ----------------------------------------------------------------------------------
+# right-hand side
+# ----------------------------------------------------------------------------------
+
+# The pair loops index with uint64: numba then emits no negative-index wraparound and
+# creates no array views, so the i loop is a plain stride-1 loop that LLVM vectorises,
+# and no reference counting is left in the right-hand side for numba to prune.
+
+
+@njit(**_HOT)
+def _pairs2(X, F, hT, awT, wst, i0, i1, n, kernel):
+    """``F[:, i] += Σ_j c_ij (x_i - x_j)`` for d = 2, ``i0 <= i < i1``, ``j`` in order.
+
+    At ``i == j``, ``s`` is replaced by 1 (as in ``FormationTerm``): the term is then
+    ``0 * 0`` and adding it to ``F`` (never ``-0``) changes no bit.
+    """
+    u0, u1 = np.uint64(i0), np.uint64(i1)
+    for j in range(np.uint64(n)):
+        xj0, xj1 = X[0, j], X[1, j]
+        jw = j * np.uint64(wst)
+        if kernel == 0:
+            for i in range(u0, u1):
+                t0 = X[0, i] - xj0
+                t1 = X[1, i] - xj1
+                s = t0 * t0 + t1 * t1
+                s = 1.0 if i == j else s
+                hh = hT[j, i]
+                c = awT[jw, i] * ((s - hh * hh) / (s * s))
+                F[0, i] += c * t0
+                F[1, i] += c * t1
+        else:
+            for i in range(u0, u1):
+                t0 = X[0, i] - xj0
+                t1 = X[1, i] - xj1
+                s = t0 * t0 + t1 * t1
+                s = 1.0 if i == j else s
+                c = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(s)) / (2.0 * s))
+                F[0, i] += c * t0
+                F[1, i] += c * t1
+
+
+@njit(**_HOT)
+def _pairs3(X, F, hT, awT, wst, i0, i1, n, kernel):
+    """As :func:`_pairs2` for d = 3."""
+    u0, u1 = np.uint64(i0), np.uint64(i1)
+    for j in range(np.uint64(n)):
+        xj0, xj1, xj2 = X[0, j], X[1, j], X[2, j]
+        jw = j * np.uint64(wst)
+        if kernel == 0:
+            for i in range(u0, u1):
+                t0 = X[0, i] - xj0
+                t1 = X[1, i] - xj1
+                t2 = X[2, i] - xj2
+                s = t0 * t0 + t1 * t1 + t2 * t2
+                s = 1.0 if i == j else s
+                hh = hT[j, i]
+                c = awT[jw, i] * ((s - hh * hh) / (s * s))
+                F[0, i] += c * t0
+                F[1, i] += c * t1
+                F[2, i] += c * t2
+        else:
+            for i in range(u0, u1):
+                t0 = X[0, i] - xj0
+                t1 = X[1, i] - xj1
+                t2 = X[2, i] - xj2
+                s = t0 * t0 + t1 * t1 + t2 * t2
+                s = 1.0 if i == j else s
+                c = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(s)) / (2.0 * s))
+                F[0, i] += c * t0
+                F[1, i] += c * t1
+                F[2, i] += c * t2
+
+
+@njit(**_HOT)
+def _pairs_gen(X, F, S, hT, awT, wst, i0, i1, n, d, kernel):
+    """Any d: per ``j``, squared distances into ``S[0]`` (over k in order), then updates."""
+    u0, u1 = np.uint64(i0), np.uint64(i1)
+    for j in range(np.uint64(n)):
+        jw = j * np.uint64(wst)
+        for i in range(u0, u1):
+            S[0, i] = 0.0
+        for k in range(d):
+            xjk = X[k, j]
+            for i in range(u0, u1):
+                t = X[k, i] - xjk
+                S[0, i] += t * t
+        if kernel == 0:
+            for i in range(u0, u1):
+                si = 1.0 if i == j else S[0, i]
+                hh = hT[j, i]
+                S[0, i] = awT[jw, i] * ((si - hh * hh) / (si * si))
+        else:
+            for i in range(u0, u1):
+                si = 1.0 if i == j else S[0, i]
+                S[0, i] = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(si)) / (2.0 * si))
+        for k in range(d):
+            xjk = X[k, j]
+            for i in range(u0, u1):
+                F[k, i] += S[0, i] * (X[k, i] - xjk)
+
+
+@njit(inline="always", **_JIT)
+def _formation_block(i0, i1, X, F, S, p):
+    """``F[:, i] = Σ_j c_ij (x_i - x_j)`` for ``i0 <= i < i1`` (eq. 10 without its sign).
+
+    ``c_ij = 2 a w_ij φ'(s_ij, h_ij)``. For pairs="all" ``awT`` is one row (all
+    ``w_ij = 1``), read for every ``j``. (The vector loops beat a scalar i-outer loop
+    from n = 4 up: 146 vs 204 ns at n = 4, 3.7 vs 25 us at n = 64.)
+    """
+    n, d = p.n, p.d
+    hT, awT, kernel = p.hT, p.awT, p.kernel
+    wst = 1 if awT.shape[0] > 1 else 0
+    for k in range(d):
+        for i in range(i0, i1):
+            F[k, i] = 0.0
+    if n < 2:
+        return
+    if d == 2:
+        _pairs2(X, F, hT, awT, wst, i0, i1, n, kernel)
+    elif d == 3:
+        _pairs3(X, F, hT, awT, wst, i0, i1, n, kernel)
+    else:
+        _pairs_gen(X, F, S, hT, awT, wst, i0, i1, n, d, kernel)
+
+
+@njit(**_HOT)
+def _interp(t, xp, fp, k):
+    """``np.interp(t, xp, fp[:, k])`` for a scalar ``t`` (numpy's compiled_base.c)."""
+    n = xp.size
+    if t != t:
+        return t
+    if n == 1:
+        return fp[0, k]
+    if t > xp[n - 1]:
+        return fp[n - 1, k]
+    if t < xp[0]:
+        return fp[0, k]
+    lo, hi = 0, n  # bisection: the largest j with xp[j] <= t
+    while lo < hi:
+        mid = lo + ((hi - lo) >> 1)
+        if t >= xp[mid]:
+            lo = mid + 1
+        else:
+            hi = mid
+    j = lo - 1
+    if j == n - 1 or xp[j] == t:
+        return fp[j, k]
+    slope = (fp[j + 1, k] - fp[j, k]) / (xp[j + 1] - xp[j])
+    res = slope * (t - xp[j]) + fp[j, k]
+    if res != res:
+        res = slope * (t - xp[j + 1]) + fp[j + 1, k]
+        if res != res and fp[j, k] == fp[j + 1, k]:
+            res = fp[j, k]
+    return res
+
+
+@njit(inline="always", **_JIT)
+def _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p):
+    """Velocity (eqs. 11-12), obstacle (eqs. 13-15) and reference terms; sum; write out."""
+    n, d = p.n, p.d
+    nd = n * d
+    beta = p.beta
+    ptr, idx, val = p.adj_ptr, p.adj_idx, p.adj_val
+    C, r2, R2, oc = p.centers, p.obs_r2, p.obs_R2, p.obs_c
+    nobs = C.shape[0]
+    mgain = -p.ref_gain
+    for i in range(i0, i1):
+        xi = i * d
+        vi = nd + i * d
+        for k in range(d):
+            Fv[i, k] = 0.0
+            Fo[i, k] = 0.0
+        # Σ_j a_ij β e / (1 + |e|²), e = v_i - v_j (zero a_ij skipped: they add 0)
+        for q in range(ptr[i], ptr[i + 1]):
+            vj = nd + idx[q] * d
+            aij = val[q]
+            ee = 0.0
+            for k in range(d):
+                e = y[vi + k] - y[vj + k]
+                ee += e * e
+            den = 1.0 + ee
+            for k in range(d):
+                Fv[i, k] += aij * ((beta * (y[vi + k] - y[vj + k])) / den)
+        # Σ_k 2 ∂U/∂q (x_i - O_k) where q <= R² (the same formula continued inside r)
+        for o in range(nobs):
+            qd = 0.0
+            for k in range(d):
+                t = y[xi + k] - C[o, k]
+                qd += t * t
+            if not (qd > R2[o]):
+                coef = 2.0 * ((oc[o] * (R2[o] - qd)) / math.pow(qd - r2[o], 3.0))
+                for k in range(d):
+                    Fo[i, k] += coef * (y[xi + k] - C[o, k])
+        ref = p.ref_mask[i]
+        for k in range(d):
+            u = ((-F[k, i]) + (-Fv[i, k])) + (-Fo[i, k])
+            if ref:
+                u = u + mgain * (y[vi + k] - Vr[0, k])
+            out[vi + k] = u
+            out[xi + k] = y[vi + k]
+
+
+@njit(inline="always", **_JIT)
+def _prologue(t, y, X, Vr, p):
+    """Positions into ``X[k, i]``; ``v_ref(t)`` into ``Vr[0]``."""
+    n, d = p.n, p.d
+    for i in range(n):
+        for k in range(d):
+            X[k, i] = y[i * d + k]
+    for k in range(d):
+        if p.ref_times.size == 0:
+            Vr[0, k] = p.ref_velocity[0, k]
+        else:
+            Vr[0, k] = _interp(t, p.ref_times, p.ref_velocity, k)
+
+
+def _workspace(p):
+    """Right-hand side scratch: ``X``, ``F``, ``Fv``, ``Fo``, ``Vr`` and ``S``."""
+    n, d = p.n, p.d
+    return (np.empty((d, n)), np.empty((d, n)), np.empty((n, d)), np.empty((n, d)),
+            np.empty((1, d)), np.empty((1, n)))
+
+
+@njit(**_HOT)
+def _rhs_ws(t, y, p, ws, out):
+    """Serial fused right-hand side ``out = f(t, y)`` using workspace ``ws``."""
+    X, F, Fv, Fo, Vr, S = ws
+    _prologue(t, y, X, Vr, p)
+    _formation_block(0, p.n, X, F, S, p)
+    _local_block(0, p.n, y, F, Fv, Fo, Vr, out, p)
+
+
+@njit(parallel=True, **_JIT)
+def _rhs_ws_par(t, y, p, ws, out, nchunks):
+    """As :func:`_rhs_ws`, the agents split into ``nchunks`` chunks run by threads.
+
+    Each agent's sums run in the same order as in the serial kernel: same bits.
+    """
+    X, F, Fv, Fo, Vr, S = ws
+    n = p.n
+    _prologue(t, y, X, Vr, p)
+    cs = (n + nchunks - 1) // nchunks
+    for c in prange(nchunks):
+        i0 = min(n, c * cs)
+        i1 = min(n, i0 + cs)
+        _formation_block(i0, i1, X, F, S, p)
+        _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p)
+
+
+@njit(inline="always", **_JIT)
+def _all_finite(a):
+    for i in range(a.size):
+        if not math.isfinite(a[i]):
+            return False
+    return True
+
+
+@njit(inline="always", **_JIT)
+def _fun(t, y, p, ws, out, nch, nf):
+    """``out = f(t, y)``: serial if ``nch`` is None (pruned at compile time), else threaded.
+
+    Like ``ClosedLoop.__call__``, a finite ``y`` with a non-finite ``f`` is remembered
+    (``nf[0] = 1``, ``nf[1] = t``, ``nf[2:] = y``) for the failure diagnosis.
+    """
+    if nch is None:
+        _rhs_ws(t, y, p, ws, out)
+    else:
+        _rhs_ws_par(t, y, p, ws, out, nch)
+    _note_nonfinite(t, y, out, nf)
+
+
+@njit(inline="always", **_JIT)
+def _note_nonfinite(t, y, out, nf):
+    if not _all_finite(out) and _all_finite(y):
+        nf[0] = 1.0
+        nf[1] = t
+        for j in range(y.size):
+            nf[2 + j] = y[j]
+
+
+def rhs(y, p: CompiledParams, out=None, t: float = 0.0, nchunks: int | None = None):
+    """``f(t, y)`` of the closed loop into ``out`` (allocated if None).
+
+    Equals ``ClosedLoop(scenario)(t, y)`` to rounding. ``nchunks`` splits the agents
+    over threads (``prange``); the result is bit-identical to the serial one.
+    """
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    if out is None:
+        out = np.empty_like(y)
+    if nchunks is None:
+        _rhs_ws(float(t), y, p, _workspace(p), out)
+    else:
+        _rhs_ws_par(float(t), y, p, _workspace(p), out, int(nchunks))
+    return out
+
+
+# ----------------------------------------------------------------------------------
+# integrator pieces
+# ----------------------------------------------------------------------------------
+
+@njit(**_HOT)
+def _pairwise_leaf(a, lo, n):
+    """numpy's pairwise summation for ``n <= 128`` (8 accumulators)."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        b = lo + i
+        r0 += a[b]
+        r1 += a[b + 1]
+        r2 += a[b + 2]
+        r3 += a[b + 3]
+        r4 += a[b + 4]
+        r5 += a[b + 5]
+        r6 += a[b + 6]
+        r7 += a[b + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(**_HOT)
+def _pairwise_big(a, stk, stf):
+    """numpy's pairwise summation above 128 elements (halves rounded down to multiples
+    of 8). numpy recurses; numba's cache cannot hold recursive functions, so the
+    recursion runs on an explicit stack: ``stk`` (3, 64) int64, ``stf`` (64,) float64.
+    """
+    n = a.size
+    st_lo, st_n, st_stage = stk[0], stk[1], stk[2]
+    st_left = stf
+    st_lo[0], st_n[0], st_stage[0] = 0, n, 0
+    sp = 1
+    ret = 0.0
+    have_ret = False
+    while sp > 0:
+        top = sp - 1
+        lo, nn = st_lo[top], st_n[top]
+        if have_ret:
+            have_ret = False
+            if st_stage[top] == 1:  # left half done: keep it, do the right half
+                st_left[top] = ret
+                st_stage[top] = 2
+                n2 = nn // 2
+                n2 -= n2 % 8
+                st_lo[sp], st_n[sp], st_stage[sp] = lo + n2, nn - n2, 0
+                sp += 1
+            else:  # both halves done
+                ret = st_left[top] + ret
+                have_ret = True
+                sp -= 1
+            continue
+        if nn <= 128:
+            ret = _pairwise_leaf(a, lo, nn)
+            have_ret = True
+            sp -= 1
+            continue
+        st_stage[top] = 1
+        n2 = nn // 2
+        n2 -= n2 % 8
+        st_lo[sp], st_n[sp], st_stage[sp] = lo, n2, 0
+        sp += 1
+    return ret
+
+
+@njit(inline="always", **_JIT)
+def _pairwise(a, stk, stf):
+    """``np.add.reduce(a)`` for contiguous float64 (numpy's pairwise summation)."""
+    if a.size <= 128:
+        return _pairwise_leaf(a, 0, a.size)
+    return _pairwise_big(a, stk, stf)
+
+
+@njit(inline="always", **_JIT)
+def _rms_sq(buf, stk, stf):
+    """``np.sqrt(np.mean(x * x))`` given ``buf = x * x``."""
+    return np.sqrt((0.0 + _pairwise(buf, stk, stf)) / buf.size)
+
+
+@njit(inline="always", **_JIT)
+def _copy(dst, src):
+    for i in range(src.size):
+        dst[i] = src[i]
+
+
+@njit(**_HOT)
+def _rk_step(A, B, C, nst, t, y, f, h, K, Ys, ynew, fnew, p, ws, nch, nf):
+    """``RungeKutta._rk_step``: stages into ``Ys[1:nst]``, ``K`` (with ``f(y_new)``)."""
+    m = y.size
+    _copy(K[0], f)
+    for s in range(1, nst + 1):
+        # s < nst: y + h (A[s, :s] @ K[:s]) at t + C[s] h; s == nst: y_new = y + h (B @ K)
+        dst = Ys[s] if s < nst else ynew
+        for j in range(m):
+            dst[j] = 0.0
+        for q in range(s):
+            c = A[s, q] if s < nst else B[q]
+            Kq = K[q]
+            for j in range(m):
+                dst[j] += c * Kq[j]
+        for j in range(m):
+            dst[j] = y[j] + h * dst[j]
+        ts = t + C[s] * h if s < nst else t + h
+        _fun(ts, dst, p, ws, K[s], nch, nf)
+    _copy(fnew, K[nst])
+
+
+@njit(inline="always", **_JIT)
+def _maximum(a, b):
+    """``np.maximum`` for scalars (NaN-propagating)."""
+    if a != a or a > b:
+        return a
+    return b
+
+
+@njit(**_HOT)
+def _err_norm(h, K, y, ynew, atol, rtol, buf, stk, stf):
+    """RMS of ``h E K / (atol + max(|y|, |y_new|) rtol)``."""
+    m = y.size
+    for j in range(m):
+        buf[j] = 0.0
+    for s in range(_DP_E.size):
+        e = _DP_E[s]
+        Ks = K[s]
+        for j in range(m):
+            buf[j] += e * Ks[j]
+    for j in range(m):
+        sc = atol + _maximum(abs(y[j]), abs(ynew[j])) * rtol
+        x = (h * buf[j]) / sc
+        buf[j] = x * x
+    return _rms_sq(buf, stk, stf)
+
+
+@njit(inline="always", **_JIT)
+def _scaled_sq(u, y, atol, rtol, buf):
+    """``buf = (u / (atol + |y| rtol))**2``."""
+    for j in range(y.size):
+        x = u[j] / (atol + abs(y[j]) * rtol)
+        buf[j] = x * x
+
+
+@njit(**_HOT)
+def _initial_step(t, y, f, t_bound, atol, rtol, p, ws, nch, nf, buf, ystg, f1, stk, stf):
+    """``RungeKutta._initial_step`` (Hairer, Nørsett & Wanner II.4)."""
+    m = y.size
+    _scaled_sq(y, y, atol, rtol, buf)
+    d0 = _rms_sq(buf, stk, stf)
+    _scaled_sq(f, y, atol, rtol, buf)
+    d1 = _rms_sq(buf, stk, stf)
+    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+    h0 = min(h0, t_bound - t)
+    for j in range(m):
+        ystg[j] = y[j] + h0 * f[j]
+    _fun(t + h0, ystg, p, ws, f1, nch, nf)
+    for j in range(m):
+        f1[j] = f1[j] - f[j]
+    _scaled_sq(f1, y, atol, rtol, buf)
+    d2 = _rms_sq(buf, stk, stf) / h0
+    if not math.isfinite(d2):
+        return h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** _DP_INIT_EXPONENT
+    return min(min(100 * h0, h1), t_bound - t)
+
+
+@njit(**_HOT)
+def _dense_q(K, Q):
+    """``Q = (K.T @ P).T`` of the DP5 continuous extension."""
+    m = K.shape[1]
+    for c in range(4):
+        Qc = Q[c]
+        for j in range(m):
+            Qc[j] = 0.0
+        for s in range(K.shape[0]):
+            pc = _DP_P[s, c]
+            Ks = K[s]
+            for j in range(m):
+                Qc[j] += Ks[j] * pc
+
+
+# Interpolants over one step [t0, t0 + h]. kind 0: cubic Hermite (RK4) from y0, y1,
+# f0, f1; kind 1: the DP5 quartic y0 + h Q [θ, θ², θ³, θ⁴]; kind 2: the chord
+# y0 + ((t - t0) / h) dy of a failed step (dy passed as f0).
+_HERMITE, _QUARTIC, _CHORD = 0, 1, 2
+
+
+@njit(**_HOT)
+def _dense(tq, kind, t0, h, y0, y1, f0, f1, Q, out):
+    """The step's interpolant at ``tq`` into ``out``."""
+    m = y0.size
+    if kind == 1:
+        th = (tq - t0) / h
+        p2 = th * th
+        p3 = math.pow(th, 3.0)
+        p4 = math.pow(th, 4.0)
+        for j in range(m):
+            out[j] = y0[j] + h * (((Q[0, j] * th + Q[1, j] * p2) + Q[2, j] * p3)
+                                  + Q[3, j] * p4)
+    elif kind == 0:
+        s = (tq - t0) / h
+        om = 1.0 - s
+        h00 = (1.0 + 2.0 * s) * (om * om)
+        h10 = s * (om * om)
+        h01 = s * s * (3.0 - 2.0 * s)
+        h11 = s * s * (s - 1.0)
+        a10 = h10 * h
+        a11 = h11 * h
+        for j in range(m):
+            out[j] = ((h00 * y0[j] + a10 * f0[j]) + h01 * y1[j]) + a11 * f1[j]
+    else:
+        th = (tq - t0) / h
+        for j in range(m):
+            out[j] = y0[j] + th * f0[j]
+
+
+@njit(**_HOT)
+def _g(code, y, n, d, C, R, dmin):
+    """Event functions of ``ClosedLoop.events``; NaN propagates like ``ndarray.min``.
+
+    ``code`` 1: ``min_{i,k} ||x_i - O_k|| - r_k``; 2: ``min_{i<j} ||x_i - x_j|| - d_min``
+    (sqrt is monotone, so the root of the minimum equals the minimum of the roots).
+    ``C``, ``R``: obstacle centres and radii; ``dmin``: the collision distance.
+    """
+    if code == 1:
+        best = np.inf
+        for i in range(n):
+            for o in range(C.shape[0]):
+                q = 0.0
+                for k in range(d):
+                    t = y[i * d + k] - C[o, k]
+                    q += t * t
+                g = np.sqrt(q) - R[o]
+                if g != g:
+                    return g
+                if g < best:
+                    best = g
+        return best
+    best = np.inf
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.0
+            for k in range(d):
+                t = y[i * d + k] - y[j * d + k]
+                s += t * t
+            if s != s:
+                return s
+            if s < best:
+                best = s
+    return np.sqrt(best) - dmin
+
+
+@njit(**_HOT)
+def _rate(code, y, n, d):
+    """``ClosedLoop._max_speed`` (code 1) or twice it (code 2): the events' rate bounds."""
+    nd = n * d
+    best = -np.inf
+    for i in range(n):
+        s = 0.0
+        for k in range(d):
+            v = y[nd + i * d + k]
+            s += v * v
+        if s != s:
+            best = s
+            break
+        if s > best:
+            best = s
+    speed = np.sqrt(best)
+    return speed if code == 1 else 2.0 * speed
+
+
+@njit(inline="always", **_JIT)
+def _g_dense(code, tq, kind, t0, h, y0, y1, f0, f1, Q, tmp, p):
+    _dense(tq, kind, t0, h, y0, y1, f0, f1, Q, tmp)
+    return _g(code, tmp, p.n, p.d, p.centers, p.radius, p.collision_distance)
+
+
+@njit(**_HOT)
+def _brentq(code, xa, xb, kind, t0, h, y0, y1, f0, f1, Q, tmp, p):
+    """scipy's ``brentq`` (Zeros/brentq.c) with xtol 1e-14, rtol 4 eps, maxiter 200."""
+    xtol, rtol = 1e-14, _EPS4
+    xpre, xcur = xa, xb
+    xblk = fblk = spre = scur = 0.0
+    fpre = _g_dense(code, xpre, kind, t0, h, y0, y1, f0, f1, Q, tmp, p)
+    fcur = _g_dense(code, xcur, kind, t0, h, y0, y1, f0, f1, Q, tmp, p)
+    if fpre * fcur > 0:
+        return xb  # scipy raises here; only when g(y1) and g(dense(t1)) disagree in sign
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    for _ in range(200):
+        if fpre * fcur < 0:
+            xblk = xpre
+            fblk = fpre
+            spre = scur = xcur - xpre
+        if abs(fblk) < abs(fcur):
+            xpre = xcur
+            xcur = xblk
+            xblk = xpre
+            fpre = fcur
+            fcur = fblk
+            fblk = fpre
+        delta = (xtol + rtol * abs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or abs(sbis) < delta:
+            return xcur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * abs(stry) < min(abs(spre), 3 * abs(sbis) - delta):
+                spre = scur
+                scur = stry
+            else:
+                spre = sbis
+                scur = sbis
+        else:
+            spre = sbis
+            scur = sbis
+        xpre = xcur
+        fpre = fcur
+        if abs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0 else -delta
+        fcur = _g_dense(code, xcur, kind, t0, h, y0, y1, f0, f1, Q, tmp, p)
+    return xcur
+
+
+@njit(**_HOT)
+def _refine(code, ta, ga, tb, gb, t1, y1, kind, t0, h, y0, f0, f1, Q, tmp, p, ycand):
+    """The driver's ``_refine``: the crossing in a bracket, its state into ``ycand``."""
+    if gb == 0.0 and tb == t1:
+        _copy(ycand, y1)
+        return tb
+    root = ta
+    if ga > 0:
+        root = _brentq(code, ta, tb, kind, t0, h, y0, y1, f0, f1, Q, tmp, p)
+    _dense(root, kind, t0, h, y0, y1, f0, f1, Q, ycand)
+    return root
+
+
+@njit(**_HOT)
+def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd):
+    """The driver's ``_scan``: prove ``g > 0`` on ``[ta, tb]`` from the rate bound, or
+    bisect (depth first, left half first) to a bracket, written to ``br``.
+
+    ``ra``, ``rb`` are the rates at ``dense(ta)``, ``dense(tb)``; each node evaluates
+    only its midpoint (the reference re-evaluates the ends: the same values). numpy
+    recurses; this walks the same tree on the explicit stack ``st``, ``sd``.
+    """
+    st[0, 0], st[0, 1], st[0, 2], st[0, 3], st[0, 4], st[0, 5] = ta, ga, ra, tb, gb, rb
+    sd[0] = 0
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        a, fa, r_a, b, fb, r_b = st[sp, 0], st[sp, 1], st[sp, 2], st[sp, 3], st[sp, 4], st[sp, 5]
+        depth = sd[sp]
+        if depth > 40 or b - a <= 1e-12 * max(1.0, abs(b)):
+            continue
+        tm = 0.5 * (a + b)
+        _dense(tm, kind, t0, h, y0, y1, f0, f1, Q, ym)
+        rm = _rate(code, ym, p.n, p.d)
+        speed = r_a  # Python's max(r_a, rm, r_b): the first of the largest
+        if rm > speed:
+            speed = rm
+        if r_b > speed:
+            speed = r_b
+        speed = 1.5 * speed
+        if fa + fb > speed * (b - a):
+            continue
+        gm = _g(code, ym, p.n, p.d, p.centers, p.radius, p.collision_distance)
+        if gm <= 0.0:
+            br[0], br[1], br[2], br[3] = a, fa, tm, gm
+            return True
+        # right half below the left one: the left is explored first, as in the reference
+        st[sp, 0], st[sp, 1], st[sp, 2], st[sp, 3], st[sp, 4], st[sp, 5] = tm, gm, rm, b, fb, r_b
+        sd[sp] = depth + 1
+        st[sp + 1, 0], st[sp + 1, 1], st[sp + 1, 2] = a, fa, r_a
+        st[sp + 1, 3], st[sp + 1, 4], st[sp + 1, 5] = tm, gm, rm
+        sd[sp + 1] = depth + 1
+        sp += 2
+    return False
+
+
+@njit(**_HOT)
+def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st, sd):
+    """The driver's ``_locate``: first crossing in ``(t0, t1]``; its state into ``ycand``.
+
+    Probes at ``t0 + θ h`` (``θ = 0.25, 0.5, 0.75``) and ``t1``; between two positive
+    values the rate-bound scan. Returns ``(found, t, g(t1, y1))``; the last is the
+    driver's next ``g_prev`` when nothing is found.
+    """
+    h = t1 - t0
+    ta, ga = t0, g0
+    ra = _rate(code, y0, p.n, p.d)  # dense(t0) is y0 (theta = 0; accepted steps are finite)
+    for q in range(4):
+        if q < 3:
+            tb = t0 + _PROBES[q] * h
+            _dense(tb, kind, t0, h, y0, y1, f0, f1, Q, tmp)
+            gb = _g(code, tmp, p.n, p.d, p.centers, p.radius, p.collision_distance)
+        else:
+            tb = t1
+            gb = _g(code, y1, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            _dense(tb, kind, t0, h, y0, y1, f0, f1, Q, tmp)
+        rb = _rate(code, tmp, p.n, p.d)
+        found = gb <= 0.0
+        if found:
+            br[0], br[1], br[2], br[3] = ta, ga, tb, gb
+        else:
+            found = _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p,
+                          br, st, sd)
+        if found:
+            root = _refine(code, br[0], br[1], br[2], br[3], t1, y1, kind, t0, h, y0, f0, f1,
+                           Q, tmp, p, ycand)
+            return True, root, gb
+        ta, ga, ra = tb, gb, rb
+    return False, 0.0, ga
+
+
+@njit(inline="always", **_JIT)
+def _store(n_out, sample, out, ke, ylast, first_bad):
+    """Sample ``n_out`` goes to ``out[n_out // ke]`` when ``n_out % ke == 0``.
+
+    ``ylast`` keeps the last finite sample; the index of the first non-finite one is
+    returned (the driver truncates there).
+    """
+    if n_out % ke == 0:
+        _copy(out[n_out // ke], sample)
+    if first_bad < 0:
+        if _all_finite(sample):
+            _copy(ylast, sample)
+        else:
+            first_bad = n_out
+    return first_bad
+
+
+@njit(**_HOT)
+def _contact(code, y, n, d, C, R):
+    """``ClosedLoop.obstacle_contact`` (code 1: ``(agent, obstacle)``) or ``agent_contact``.
+
+    The first argmin in row-major order, as ``np.argmin`` on the full matrices.
+    """
+    ncol = C.shape[0] if code == 1 else n
+    best = np.inf
+    bi = bj = 0
+    first = True
+    for i in range(n):
+        for j in range(ncol):
+            if code != 1 and j == i:
+                continue
+            s = 0.0
+            for k in range(d):
+                t = y[i * d + k] - (C[j, k] if code == 1 else y[j * d + k])
+                s += t * t
+            g = np.sqrt(s) - R[j] if code == 1 else np.sqrt(s)
+            if first or g < best:
+                best, bi, bj, first = g, i, j, False
+    if code == 1:
+        return bi, bj
+    return min(bi, bj), max(bi, bj)
+
+
+@njit(**_HOT)
+def _chord_event(code_obs, code_agt, t0, y0, ts, Ys, nst, ynew, t_new, dy, Q, tmp, ycand, p,
+                 evy, order, tt):
+    """The driver's ``_event_on_chord`` after a failed fixed step.
+
+    The step's finite states (stages ``Ys[1:nst]`` at times ``ts[1:nst]``, then
+    ``(t_new, y_new)``), in time order (stable), are checked in turn; the first with a
+    contact gives the event, located on the chord from ``(t0, y0)``; its state goes to
+    ``evy``. Returns ``(code, t)`` (code 0: none). ``order``, ``tt``: scratch (>= nst).
+    """
+    m = y0.size
+    for s in range(1, nst):
+        tt[s - 1] = ts[s]
+    tt[nst - 1] = t_new
+    for s in range(nst):
+        order[s] = s
+    for a in range(1, nst):  # insertion sort: stable, like sorted()
+        b = a
+        while b > 0 and tt[order[b - 1]] > tt[order[b]]:
+            order[b - 1], order[b] = order[b], order[b - 1]
+            b -= 1
+    for r in range(nst):
+        s = order[r]
+        t1 = tt[s]
+        y1 = Ys[s + 1] if s < nst - 1 else ynew
+        if not _all_finite(y1) or not t1 > t0:
+            continue
+        best = 0
+        best_t = 0.0
+        for code in (code_obs, code_agt):
+            if code == 0:
+                continue
+            g1 = _g(code, y1, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            if g1 > 0:
+                continue
+            for j in range(m):
+                dy[j] = y1[j] - y0[j]
+            ga = _g(code, y0, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            th = _refine(code, t0, ga, t1, g1, t1, y1, _CHORD, t0, t1 - t0, y0, dy, dy, Q,
+                         tmp, p, ycand)
+            if best == 0 or th < best_t:
+                best, best_t = code, th
+                _copy(evy, ycand)
+        if best:
+            return best, best_t
+    return 0, 0.0
+
+
+@njit(inline="always", **_JIT)
+def _solve_core(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p,
+                nch, out, ke, ylast, evy, nf, info_i, info_f):
+    """:func:`formsim.integrate.solve` of ``ClosedLoop`` with its events, compiled.
+
+    Fills ``out`` (samples, every ``ke``-th), ``ylast`` (last finite sample), ``evy``
+    (event state), ``nf`` (last finite state with a non-finite right-hand side, for
+    ``ClosedLoop.diagnose``), ``info_i`` (n_out, status, nfev, nsteps, nrejected, event
+    indices, first non-finite sample or -1, chord flag, has-nf flag) and ``info_f``
+    (event time, failure data, time of ``nf``).
+    """
+    m = y0.size
+    n, d = p.n, p.d
+    nst = 6 if method == 1 else 4
+    ws = (np.empty((d, n)), np.empty((d, n)), np.empty((n, d)), np.empty((n, d)),
+          np.empty((1, d)), np.empty((1, n)))
+    mats = (np.zeros((nst + 1, m)), np.zeros((nst, m)), np.zeros((4, m)), np.empty((96, 6)))
+    vecs = (np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
+            np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(nst), np.empty(4),
+            np.empty(64))
+    ints = (np.empty(96, dtype=np.int64), np.empty((3, 64), dtype=np.int64))
+    _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch, out, ke,
+         ylast, evy, nf, info_i, info_f, ws, mats, vecs, ints)
+
+
+@njit(**_HOT)
+def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch, out, ke,
+         ylast, evy, nf, info_i, info_f, ws, mats, vecs, ints):
+    """The integration loop of :func:`_solve_core`, on preallocated buffers (no allocation,
+    so it runs without reference counting)."""
+    T = t_eval.size
+    t0 = t_eval[0]
+    t_end = t_eval[T - 1]
+    adaptive = method == 1
+    kind = _QUARTIC if adaptive else _HERMITE
+    nst = 6 if adaptive else 4
+    A = _DP_A if adaptive else _RK4_A
+    B = _DP_B if adaptive else _RK4_B
+    Cn = _DP_C if adaptive else _RK4_C
+    n, d = p.n, p.d
+    K, Ys, Q, st = mats
+    y, f, ynew, fnew, yold, fold, buf, tmp, ym, ycand, ts, br, stf = vecs
+    sd, stk = ints
+    _copy(y, y0)
+    _copy(yold, y0)
+    nf[0] = 0.0
+    first_bad = _store(0, y0, out, ke, ylast, -1)
+    n_out = 1
+    status = OK
+    nsteps = nrej = kfix = 0
+    fa = fb = 0.0
+    rec = 0
+    rec_t = 0.0
+    chord = 0
+    code_obs = 1 if p.has_obstacle_event else 0
+    code_agt = 2 if p.has_agent_event else 0
+    g_obs = _g(code_obs, y0, n, d, p.centers, p.radius, p.collision_distance) if code_obs else 0.0
+    g_agt = _g(code_agt, y0, n, d, p.centers, p.radius, p.collision_distance) if code_agt else 0.0
+    _fun(t0, y, p, ws, f, nch, nf)
+    nfev = 1
+    t = t0
+    if not _all_finite(f):  # the driver's check of f(t0, y0)
+        status = FAIL_INIT
+        fa = t0
+        t = t_end
+    _copy(fold, f)
+    t_old = t0
+    h_last = 0.0
+    h_next = 0.0
+    if adaptive and status == OK:
+        if dt_given:
+            h_next = min(dt, max_step)
+        else:
+            h_next = _initial_step(t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp,
+                                   stk, stf)
+            nfev += 1
+    while t < t_end:
+        if nsteps >= max_steps:
+            status = FAIL_MAXSTEPS
+            fa = t
+            break
+        t_before = t
+        if adaptive:
+            min_step = 10 * abs(np.nextafter(t, np.inf) - t)
+            hh = min(h_next, max_step)
+            rejected = False
+            failed = False
+            t_new = t
+            while True:
+                if hh < min_step:
+                    failed = True
+                    break
+                t_new = t + hh
+                if t_new > t_end or t_end - t_new < min_step:
+                    t_new = t_end
+                hh = t_new - t
+                _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, ws, nch, nf)
+                nfev += nst
+                err = _err_norm(hh, K, y, ynew, atol, rtol, buf, stk, stf)
+                if not math.isfinite(err):  # a trial stage met a singularity
+                    hh *= _MIN_FACTOR
+                    rejected = True
+                    nrej += 1
+                    continue
+                if err < 1.0:
+                    if err == 0:
+                        factor = _MAX_FACTOR
+                    else:
+                        factor = min(_MAX_FACTOR, _SAFETY * err**_DP_EXPONENT)
+                    if rejected:
+                        factor = min(1.0, factor)
+                    h_next = hh * factor
+                    break
+                hh *= max(_MIN_FACTOR, _SAFETY * err**_DP_EXPONENT)
+                rejected = True
+                nrej += 1
+            if failed:
+                status = FAIL_UNDERFLOW
+                fa = min_step
+                fb = t
+                break
+        else:
+            kfix += 1
+            t_new = min(t0 + kfix * dt, t_end)
+            if t_end - t_new < 1e-9 * dt:
+                t_new = t_end
+            hh = t_new - t
+            _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, ws, nch, nf)
+            nfev += nst
+            if not (_all_finite(ynew) and _all_finite(fnew)):
+                status = FAIL_FIXED
+                fa = t
+                fb = t_new
+                if code_obs or code_agt:
+                    for s in range(1, nst):
+                        ts[s] = t + Cn[s] * hh
+                    rec, rec_t = _chord_event(code_obs, code_agt, t, y, ts, Ys, nst, ynew,
+                                              t_new, fnew, Q, tmp, ycand, p, evy, sd, stf)
+                    if rec:
+                        status = rec
+                        chord = 1
+                break
+        # accept: (t_old, y_old, f_old) <- (t, y, f) <- (t_new, y_new, f_new)
+        t_old = t
+        yold, y, ynew = y, ynew, yold
+        fold, f, fnew = f, fnew, fold
+        h_last = hh
+        t = t_new
+        nsteps += 1
+        if not _all_finite(y):  # the steppers never accept one; kept as in the driver
+            status = FAIL_NONFINITE
+            fa = t_before
+            break
+        if adaptive and (code_obs or code_agt or n_out < T):
+            _dense_q(K, Q)
+        for code in (code_obs, code_agt):
+            if code == 0:
+                continue
+            g_prev = g_obs if code == 1 else g_agt
+            hit, th, g_end = _locate(code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym,
+                                     p, ycand, br, st, sd)
+            if code == 1:  # g(t, y) at the step end: the next step's g_prev
+                g_obs = g_end
+            else:
+                g_agt = g_end
+            if hit and (rec == 0 or th < rec_t):
+                rec, rec_t = code, th
+                _copy(evy, ycand)
+        t_stop = rec_t if rec else t
+        while n_out < T and (t_eval[n_out] < t_stop or (rec == 0 and t_eval[n_out] == t_stop)):
+            tk = t_eval[n_out]
+            if tk == t:
+                first_bad = _store(n_out, y, out, ke, ylast, first_bad)
+            else:
+                _dense(tk, kind, t_old, h_last, yold, y, fold, f, Q, tmp)
+                first_bad = _store(n_out, tmp, out, ke, ylast, first_bad)
+            n_out += 1
+        if rec:
+            status = rec
+            break
+    if status == OK and n_out < T:  # defensive, as in the driver
+        status = FAIL_ENDED
+    eva = evb = -1
+    if rec:
+        eva, evb = _contact(rec, evy, n, d, p.centers, p.radius)
+    # the driver truncates at the first non-finite sample (not on its early return)
+    info_i[I_NOUT] = n_out if (first_bad < 0 or status == FAIL_INIT) else first_bad
+    info_i[I_STATUS] = status
+    info_i[I_NFEV] = nfev
+    info_i[I_NSTEPS] = nsteps
+    info_i[I_NREJ] = nrej
+    info_i[I_EVA] = eva
+    info_i[I_EVB] = evb
+    info_i[I_BAD] = first_bad if status != FAIL_INIT else -1
+    info_i[I_CHORD] = chord
+    info_i[I_NF] = 1 if nf[0] != 0.0 else 0
+    info_f[F_EVT] = rec_t
+    info_f[F_A] = fa
+    info_f[F_B] = fb
+    info_f[F_NFT] = nf[1]
+
+
+@njit(**_JIT)
+def _solve_one(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch,
+               out, ke, ylast, evy, nf, info_i, info_f):
+    """One run; ``nch`` None: serial right-hand side, an int: threaded over agents."""
+    _solve_core(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch,
+                out, ke, ylast, evy, nf, info_i, info_f)
+
+
+@njit(parallel=True, **_JIT)
+def _solve_batch(method, t_eval, Y0, rtol, atol, dt, dt_given, max_step, max_steps, p,
+                 out, ke, ylast, evy, nf, info_i, info_f):
+    """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`."""
+    for b in prange(Y0.shape[0]):
+        _solve_one(method, t_eval, Y0[b], rtol, atol, dt, dt_given, max_step, max_steps, p,
+                   None, out[b], ke, ylast[b], evy[b], nf[b], info_i[b], info_f[b])
+
+
+# ----------------------------------------------------------------------------------
+# Python entry points
+# ----------------------------------------------------------------------------------
+
+def _method_code(method: str) -> int:
+    if method.startswith("scipy:"):
+        raise NotImplementedError("compiled backend: scipy methods run on the numpy path")
+    if method not in METHOD_CODES:
+        raise ValueError(
+            f"unknown method {method!r}; use one of {sorted(METHOD_CODES)} or 'scipy:<name>'"
+        )
+    return METHOD_CODES[method]
+
+
+def _prepare(scenario, t_eval, method, dt):
+    code = _method_code(method)
+    if code == 0 and dt is None:
+        raise ValueError("a fixed-step run needs dt")
+    p = params_from_scenario(scenario)
+    t_eval = np.ascontiguousarray(t_eval, dtype=np.float64)
+    dt_given = dt is not None
+    return code, p, t_eval, float(dt) if dt_given else 0.0, dt_given
+
+
+_CHORD_NOTE = " (located on a chord of a failed step)"
+
+
+def _message(scenario, ii, ff, max_steps: int) -> str:
+    """The driver's message for the core's status (events as ``ClosedLoop.events``)."""
+    status = int(ii[I_STATUS])
+    t_evt = float(ff[F_EVT])
+    note = _CHORD_NOTE if ii[I_CHORD] else ""
+    if status == EVENT_OBSTACLE:
+        i, k = int(ii[I_EVA]), int(ii[I_EVB])
+        return (
+            f"collision at t={t_evt:.6f} s: agent {i} reached the surface of "
+            f"obstacles[{k}] (distance to centre = radius {scenario.obstacles[k].radius:g} m)"
+            + note
+        )
+    if status == EVENT_AGENTS:
+        return (
+            f"collision at t={t_evt:.6f} s: agents {int(ii[I_EVA])} and {int(ii[I_EVB])} "
+            f"came within collision_distance {scenario.collision_distance:g} m" + note
+        )
+    if status == FAIL_FIXED:
+        return f"non-finite state in the fixed step from t={ff[F_A]:.6g} to t={ff[F_B]:.6g}"
+    if status == FAIL_UNDERFLOW:
+        return f"step size fell below {ff[F_A]:.3g} s at t={ff[F_B]:.9g}"
+    if status == FAIL_MAXSTEPS:
+        return f"gave up after {max_steps} steps at t={ff[F_A]:.6g} s"
+    if status == FAIL_NONFINITE:
+        return f"non-finite state in the step from t={ff[F_A]:.9g} s"
+    if status == FAIL_ENDED:
+        return "integration ended before the last output time"
+    if status == FAIL_INIT:
+        return f"non-finite right-hand side at the initial state (t={ff[F_A]:g} s)"
+    return ""
+
+
+def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
+    """A :class:`formsim.integrate.Solution` from the core's outputs (``ys``: (>= n_out, m))."""
+    from .integrate import Solution
+
+    status = int(ii[I_STATUS])
+    message = _message(scenario, ii, ff, max_steps)
+    record = None
+    if status in (EVENT_OBSTACLE, EVENT_AGENTS):
+        name = "obstacle" if status == EVENT_OBSTACLE else "agents"
+        record = EventRecord(name, float(ff[F_EVT]), np.array(evy, copy=True), message)
+    name = STATUS_NAMES[status]
+    n_out = int(ii[I_NOUT])
+    if int(ii[I_BAD]) >= 0:
+        name, message = "failed", message or "non-finite interpolated state"
+    return Solution(
+        t_eval[:n_out].copy(),
+        np.array(ys[:n_out], copy=True),
+        name,
+        message,
+        record,
+        int(ii[I_NFEV]),
+        int(ii[I_NSTEPS]),
+        int(ii[I_NREJ]),
+    )
+
+
+def solve_compiled(
+    scenario,
+    t_eval,
+    y0,
+    method: str = "dopri5",
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    dt: float | None = None,
+    max_steps: int = 10_000_000,
+    *,
+    max_step: float = np.inf,
+    parallel: bool | None = None,
+    loop=None,
+):
+    """Compiled ``solve(ClosedLoop(scenario), t_eval, y0, method, ..., events=loop.events())``.
+
+    Returns the same :class:`~formsim.integrate.Solution` as the numpy driver (to
+    rounding; see the module notes). ``parallel`` (default ``n >= PARALLEL_MIN_AGENTS``)
+    evaluates the right-hand side with threads; the result is the same bit for bit.
+    With ``loop`` (a ``ClosedLoop``), ``loop.last_nonfinite`` is set as the numpy run
+    would have set it, so that ``loop.diagnose`` words a failure the same way.
+
+    Raises
+    ------
+    NotImplementedError
+        For ``scipy:*`` methods and whatever :func:`params_from_scenario` rejects.
+    """
+    code, p, t_eval, dtv, dt_given = _prepare(scenario, t_eval, method, dt)
+    y0 = np.array(y0, dtype=np.float64, order="C", copy=True)
+    m = y0.size
+    if m != 2 * p.n * p.d:
+        raise ValueError(f"y0 has {m} entries; expected 2 n d = {2 * p.n * p.d}")
+    if parallel is None:
+        parallel = p.n >= PARALLEL_MIN_AGENTS
+    nth = numba.get_num_threads()
+    # Two chunks per thread: with one each, numba's scheduler ran both chunks on one
+    # thread here (N=1024: 1.7 Gpair/s with 2 chunks, 2.35 with 4, 1.2 serial).
+    nch = 2 * nth if (parallel and nth > 1) else None
+    out = np.empty((t_eval.size, m))
+    ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
+    ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
+    _solve_one(code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step),
+               int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff)
+    if loop is not None and ii[I_NF]:
+        loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
+    return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps))
+
+
+@dataclass(frozen=True)
+class BatchSolution:
+    """What :func:`solve_batch_compiled` returns; arrays have a leading batch axis ``B``.
+
+    Attributes
+    ----------
+    y_final : (B, m)
+        The event state after an event, else the last stored (finite) sample.
+    t_final : (B,)
+        The event time, else the time of the last stored sample.
+    status : (B,) int
+        Driver codes: 0 ok, 1 obstacle event, 2 agent event, >= 3 failed
+        (:data:`STATUS_NAMES`).
+    status_name, message : tuple of str
+        As :attr:`Solution.status` and :attr:`Solution.message`.
+    event_t, event_y : (B,), (B, m)
+        Event time and state (meaningful where ``status`` is 1 or 2).
+    event_index : (B, 2) int
+        ``(agent, obstacle)`` for an obstacle event, ``(i, j)`` for an agent event.
+    n_out, nfev, nsteps, nrejected : (B,) int
+    t : (T,)
+        The requested output grid.
+    keep_every : int
+    trajectories : (B, ceil(T / keep_every), m) or None
+        Samples ``0, k, 2k, ...`` of ``t`` (``k = keep_every``); run ``b`` has
+        ``ceil(n_out[b] / k)`` valid rows.
+    """
+
+    y_final: np.ndarray
+    t_final: np.ndarray
+    status: np.ndarray
+    status_name: tuple
+    message: tuple
+    event_t: np.ndarray
+    event_y: np.ndarray
+    event_index: np.ndarray
+    n_out: np.ndarray
+    nfev: np.ndarray
+    nsteps: np.ndarray
+    nrejected: np.ndarray
+    t: np.ndarray
+    keep_every: int
+    trajectories: np.ndarray | None
+    info_i: np.ndarray
+    info_f: np.ndarray
+    nonfinite: np.ndarray
+    scenario: object
+    max_steps: int
+
+    def solution(self, b: int):
+        """Run ``b`` as the :class:`~formsim.integrate.Solution` :func:`solve_compiled`
+        gives (needs ``keep_every=1``)."""
+        if self.keep_every != 1 or self.trajectories is None:
+            raise ValueError("solution() needs the full trajectories (keep_every=1)")
+        return _solution(self.scenario, self.t, self.trajectories[b], self.info_i[b],
+                         self.info_f[b], self.event_y[b], self.max_steps)
+
+    def last_nonfinite(self, b: int):
+        """``ClosedLoop.last_nonfinite`` of run ``b`` (``(t, y)`` or None)."""
+        if not self.info_i[b, I_NF]:
+            return None
+        return float(self.info_f[b, F_NFT]), self.nonfinite[b, 2:].copy()
+
+
+def solve_batch_compiled(
+    scenario,
+    t_eval,
+    Y0,
+    method: str = "dopri5",
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    dt: float | None = None,
+    max_steps: int = 10_000_000,
+    keep_every: int = 0,
+    *,
+    max_step: float = np.inf,
+) -> BatchSolution:
+    """Run ``B`` initial states ``Y0`` (shape ``(B, m)``) of one scenario, threads over runs.
+
+    ``prange`` over the runs; each run is exactly :func:`solve_compiled` from its row
+    of ``Y0`` (serial right-hand side), bit for bit. With ``keep_every > 0`` every
+    ``keep_every``-th output sample is kept.
+    """
+    code, p, t_eval, dtv, dt_given = _prepare(scenario, t_eval, method, dt)
+    Y0 = np.ascontiguousarray(Y0, dtype=np.float64)
+    if Y0.ndim != 2 or Y0.shape[1] != 2 * p.n * p.d:
+        raise ValueError(f"Y0 must have shape (B, {2 * p.n * p.d}); got {Y0.shape}")
+    if isinstance(keep_every, bool) or int(keep_every) < 0:
+        raise ValueError("keep_every must be a non-negative integer")
+    keep_every = int(keep_every)
+    B, m = Y0.shape
+    T = t_eval.size
+    if keep_every > 0:
+        ke = keep_every
+        out = np.zeros((B, -(-T // ke), m))
+    else:
+        ke = T + 1
+        out = np.zeros((B, 1, m))
+    ylast, evy, nf = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m + 2))
+    ii, ff = np.zeros((B, _NI), dtype=np.int64), np.zeros((B, _NF))
+    _solve_batch(code, t_eval, Y0, float(rtol), float(atol), dtv, dt_given, float(max_step),
+                 int(max_steps), p, out, ke, ylast, evy, nf, ii, ff)
+    status = ii[:, I_STATUS].copy()
+    n_out = ii[:, I_NOUT].copy()
+    is_event = (status == EVENT_OBSTACLE) | (status == EVENT_AGENTS)
+    y_final = np.where(is_event[:, None], evy, ylast)
+    t_final = np.where(is_event, ff[:, F_EVT], t_eval[np.maximum(n_out - 1, 0)])
+    names, messages = [], []
+    for b in range(B):
+        name = STATUS_NAMES[int(status[b])]
+        msg = _message(scenario, ii[b], ff[b], int(max_steps))
+        if ii[b, I_BAD] >= 0:
+            name, msg = "failed", msg or "non-finite interpolated state"
+        names.append(name)
+        messages.append(msg)
+    return BatchSolution(
+        y_final, t_final, status, tuple(names), tuple(messages), ff[:, F_EVT].copy(), evy,
+        ii[:, [I_EVA, I_EVB]].copy(), n_out, ii[:, I_NFEV].copy(), ii[:, I_NSTEPS].copy(),
+        ii[:, I_NREJ].copy(), t_eval, keep_every, out if keep_every > 0 else None, ii, ff, nf,
+        scenario, int(max_steps),
+    )
