@@ -471,25 +471,24 @@ def simulate_batch(
     engine = _backend(scenario, backend)
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
     if engine == "numpy":
-        results = [simulate(sc, backend="numpy") for sc in runs]
+        results = (simulate(sc, backend="numpy") for sc in runs)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block)
     return _collect(results, store, every)
 
 
-def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int) -> list[Result]:
+def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
     """The batch on numba threads (``prange`` over runs), packaged run by run.
 
     Each run keeps its own step-size control, so a run's result does not depend on
     the batch it is in; full trajectories are needed for the metrics, so the batch
-    goes in blocks of ``block`` runs to bound memory.
+    goes in blocks of ``block`` runs to bound memory. Yields one Result at a time.
     """
     from ._compiled import solve_batch_compiled
 
     tc = scenario.time
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = np.concatenate([x0.reshape(len(runs), -1), v0.reshape(len(runs), -1)], axis=1)
-    results = []
     for lo in range(0, len(runs), block):
         start = _time.perf_counter()
         bs = solve_batch_compiled(
@@ -509,46 +508,52 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int) -> list[
             nonfinite = bs.last_nonfinite(k)
             if nonfinite is not None:
                 loop.last_nonfinite = nonfinite
-            results.append(_package(runs[lo + k], loop, bs.solution(k), wall, "numba"))
-    return results
+            yield _package(runs[lo + k], loop, bs.solution(k), wall, "numba")
 
 
-def _collect(results: list[Result], store: str, every: int) -> BatchResult:
-    def final(r, name):
-        if r.event is not None:
-            return getattr(r.event, name)
-        return getattr(r, name)[-1]
+def _collect(results, store: str, every: int) -> BatchResult:
+    """Reduce an iterable of Results to final states and metrics, one run at a time.
 
-    x_final = np.array([final(r, "x") for r in results])
-    v_final = np.array([final(r, "v") for r in results])
-    t_final = np.array([r.metrics["t_final"] for r in results])
-    status = np.array([r.status for r in results])
+    Only the summaries (and, with ``store="trajectory"``, the subsampled Results) are
+    kept, so memory grows with the number of runs, not with their trajectories.
+    """
+    xs, vs, statuses, messages, metric_list, kept = [], [], [], [], [], []
+    for r in results:
+        xs.append(r.event.x if r.event is not None else r.x[-1].copy())
+        vs.append(r.event.v if r.event is not None else r.v[-1].copy())
+        statuses.append(r.status)
+        messages.append(r.message)
+        metric_list.append(r.metrics)
+        if store == "trajectory":
+            kept.append(_subsample(r, every))
+    first = metric_list[0]
     metrics: dict = {}
-    for key in results[0].metrics:
+    for key in first:
         if key == "claims":
             metrics["claims"] = {
                 c: {
-                    "holds": np.array([r.metrics["claims"][c]["holds"] for r in results]),
+                    "holds": np.array([m["claims"][c]["holds"] for m in metric_list]),
                     "value": np.array(
                         [
-                            np.nan
-                            if r.metrics["claims"][c]["value"] is None
-                            else r.metrics["claims"][c]["value"]
-                            for r in results
+                            np.nan if m["claims"][c]["value"] is None else m["claims"][c]["value"]
+                            for m in metric_list
                         ]
                     ),
                 }
-                for c in results[0].metrics["claims"]
+                for c in first["claims"]
             }
         else:
             metrics[key] = np.array(
-                [np.nan if r.metrics[key] is None else r.metrics[key] for r in results], dtype=float
+                [np.nan if m[key] is None else m[key] for m in metric_list], dtype=float
             )
-    trajectories = None
-    if store == "trajectory":
-        trajectories = tuple(_subsample(r, every) for r in results)
     return BatchResult(
-        x_final, v_final, t_final, status, tuple(r.message for r in results), metrics, trajectories
+        np.array(xs),
+        np.array(vs),
+        metrics["t_final"].copy(),
+        np.array(statuses),
+        tuple(messages),
+        metrics,
+        tuple(kept) if store == "trajectory" else None,
     )
 
 
