@@ -38,6 +38,7 @@ __all__ = [
 ]
 
 METHOD_NAMES = ("rk4", "dopri5")
+
 PROTOCOL_NAMES = ("paper", "linear-consensus", "olfati-saber")
 # Parameters of the rival protocols: (default, must be positive). ``None``: derived.
 PROTOCOL_OPTIONS = {
@@ -90,27 +91,7 @@ SCHEMA: dict[str, Any] = {
         "beta": None,
         "gamma": None,
         "kernel": None,
-        "linear-consensus": {"k_p": None, "k_v": None},
-        "olfati-saber": {
-            k: None
-            for k in (
-                "d",
-                "ratio",
-                "beta_ratio",
-                "eps",
-                "a",
-                "b",
-                "h_alpha",
-                "h_beta",
-                "c1_alpha",
-                "c1_beta",
-                "c1_gamma",
-                "c2_alpha",
-                "c2_beta",
-                "c2_gamma",
-            )
-        },
-        "cbf": {"margin": None, "d_min": None, "k0": None, "k1": None},
+        **{proto: dict.fromkeys(opts) for proto, opts in PROTOCOL_OPTIONS.items()},
     },
     "actuator": {"u_max": None, "saturation": None},
     "obstacles": [{"center": None, "radius": None, "detection_radius": None}],

@@ -27,7 +27,7 @@ from .protocols import (
     VelocityConsensusTerm,
 )
 from .results import BatchResult, EventInfo, Result
-from .scenario import Scenario
+from .scenario import PROTOCOL_OPTIONS, Scenario
 
 __all__ = ["build_protocol", "ClosedLoop", "simulate", "simulate_batch"]
 
@@ -94,24 +94,7 @@ def _aligned_offsets(scenario: Scenario) -> np.ndarray:
 
 def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
     p = scenario.protocol
-    opts = {
-        k: p.option("olfati-saber", k)
-        for k in (
-            "ratio",
-            "beta_ratio",
-            "eps",
-            "a",
-            "b",
-            "h_alpha",
-            "h_beta",
-            "c1_alpha",
-            "c1_beta",
-            "c1_gamma",
-            "c2_alpha",
-            "c2_beta",
-            "c2_gamma",
-        )
-    }
+    opts = {k: p.option("olfati-saber", k) for k in PROTOCOL_OPTIONS["olfati-saber"] if k != "d"}
     d = p.option("olfati-saber", "d")
     if d is None:  # the lattice spacing: the formation's nearest-neighbour distance
         h = scenario.formation.distances
