@@ -247,7 +247,7 @@ def _time_options(scenario: Scenario, options: dict) -> Scenario:
     if unknown:
         raise FormsimError(
             sorted(unknown)[0],
-            f"unknown option; simulate() takes {', '.join(_TIME_OPTIONS)} (and progress)",
+            f"unknown option; simulate() takes {', '.join(_TIME_OPTIONS)} (and backend, progress)",
         )
     return scenario.with_time(**options) if options else scenario
 
