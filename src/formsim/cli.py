@@ -90,9 +90,14 @@ def _run_one(sc, out: Path, plots: bool, animate: bool, quiet: bool = False):
             for k, c in m["claims"].items()
         )
         click.echo(f"  claims                {claims}")
+        st = result.stats
+        note = {
+            "compiled": " (includes compiling the numba kernels: a first run)",
+            "loaded": " (includes loading the compiled kernels from numba's cache)",
+        }.get(st.get("compiled"), "")
         click.echo(
-            f"  solver {result.stats['method']}: {result.stats['nsteps']} steps, "
-            f"{result.stats['nfev']} evaluations, {result.stats['wall_time']:.3f} s"
+            f"  solver {st['method']} ({st['backend']}): {st['nsteps']} steps, "
+            f"{st['nfev']} evaluations, wall {st['wall_time']:.3f} s{note}"
         )
         click.echo(f"  outputs in {out}/")
     return result

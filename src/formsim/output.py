@@ -41,7 +41,8 @@ def summary_dict(result: Result) -> dict:
     event = None
     if ev is not None:
         event = {"kind": ev.kind, "t": ev.t, "agents": list(ev.agents), "obstacle": ev.obstacle}
-    solver = {k: v for k, v in result.stats.items() if k != "wall_time"}
+    # Timings and whether this process compiled the kernels vary between reruns.
+    solver = {k: v for k, v in result.stats.items() if k not in ("wall_time", "compiled")}
     sc = result.scenario
     return {
         "formsim_version": __version__,

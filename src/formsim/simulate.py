@@ -324,11 +324,17 @@ def simulate(
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = loop.pack(scenario.positions, scenario.velocities)
     start = _time.perf_counter()
+    compiled = None
     if engine == "numba":
-        from ._compiled import solve_compiled
+        from . import _compiled
 
-        sol = solve_compiled(
+        before = _compile_count(_compiled._solve_one)
+        sol = _compiled.solve_compiled(
             scenario, t_eval, y0, tc.method, tc.rtol, tc.atol, tc.dt, tc.max_steps, loop=loop
+        )
+        after = _compile_count(_compiled._solve_one)
+        compiled = (
+            "compiled" if after[1] > before[1] else "loaded" if after[0] > before[0] else None
         )
         if progress is not None:
             progress(float(sol.t[-1]))
@@ -346,7 +352,17 @@ def simulate(
             progress=progress,
         )
     wall = _time.perf_counter() - start
-    return _package(scenario, loop, sol, wall, engine)
+    result = _package(scenario, loop, sol, wall, engine)
+    # A first run compiles the kernels, a first call in a process loads them from numba's
+    # cache: both count in the wall time, so say which happened ("compiled", "loaded", None).
+    result.stats["compiled"] = compiled
+    return result
+
+
+def _compile_count(dispatcher) -> tuple[int, int]:
+    """``(loaded from cache, compiled)`` signature counts of a numba dispatcher so far."""
+    stats = dispatcher.stats
+    return sum(stats.cache_hits.values()), sum(stats.cache_misses.values())
 
 
 def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str) -> Result:
