@@ -31,8 +31,17 @@ def _pair(sc, method, dt, t_final, y0=None, rtol=1e-8, atol=1e-8, max_steps=10_0
     t_eval = output_grid(t_final, dt)
     loop_c, loop_n = ClosedLoop(sc), ClosedLoop(sc)
     comp = C.solve_compiled(sc, t_eval, y0, method, rtol, atol, dt, max_steps, loop=loop_c)
-    ref = solve(loop_n, t_eval, y0, method, rtol=rtol, atol=atol, dt=dt,
-                events=loop_n.events(), max_steps=max_steps)
+    ref = solve(
+        loop_n,
+        t_eval,
+        y0,
+        method,
+        rtol=rtol,
+        atol=atol,
+        dt=dt,
+        events=loop_n.events(),
+        max_steps=max_steps,
+    )
     return comp, ref, loop_c, loop_n
 
 
@@ -62,32 +71,53 @@ def _paper(name="paper-a", **changes):
 @pytest.fixture(scope="module")
 def tetra():
     """3-D: tetrahedron on a directed ring, with a piecewise-linear reference schedule."""
-    return scenario_from_dict({
-        "name": "tetra", "time": {"t_final": 3.0, "dt": 0.01},
-        "agents": {"count": 4, "dim": 3, "seed": 2,
-                   "positions": {"around": "formation", "noise": 0.3},
-                   "velocities": {"box": [[-1, -1, -1], [1, 1, 1]]}},
-        "graph": {"kind": "ring"}, "formation": {"shape": "tetrahedron", "side": 3.0},
-        "obstacles": [{"center": [4.0, 1.0, 0.5], "radius": 0.5, "detection_radius": 2.5}],
-        "reference": {"velocity": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.5], [0.5, 0.5, 0.5]],
-                      "times": [0.5, 1.2, 2.0], "gain": 2.0, "agents": [0, 2]},
-    })
+    return scenario_from_dict(
+        {
+            "name": "tetra",
+            "time": {"t_final": 3.0, "dt": 0.01},
+            "agents": {
+                "count": 4,
+                "dim": 3,
+                "seed": 2,
+                "positions": {"around": "formation", "noise": 0.3},
+                "velocities": {"box": [[-1, -1, -1], [1, 1, 1]]},
+            },
+            "graph": {"kind": "ring"},
+            "formation": {"shape": "tetrahedron", "side": 3.0},
+            "obstacles": [{"center": [4.0, 1.0, 0.5], "radius": 0.5, "detection_radius": 2.5}],
+            "reference": {
+                "velocity": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.5], [0.5, 0.5, 0.5]],
+                "times": [0.5, 1.2, 2.0],
+                "gain": 2.0,
+                "agents": [0, 2],
+            },
+        }
+    )
 
 
 @pytest.fixture(scope="module")
 def grid40():
     """40 agents: the vectorised pair loop, split into thread chunks."""
-    return scenario_from_dict({
-        "name": "grid40", "time": {"t_final": 0.5, "dt": 0.01},
-        "agents": {"count": 40, "seed": 4, "positions": {"around": "formation", "noise": 0.2},
-                   "velocities": {"box": [[-1, -1], [1, 1]]}},
-        "graph": {"kind": "ring"}, "formation": {"shape": "grid", "side": 2.0, "pairs": "graph"},
-        "obstacles": [{"center": [5.0, 3.0], "radius": 0.5, "detection_radius": 4.0}],
-        "reference": {"velocity": [0.5, 0.2], "gain": 1.0, "agents": [0]},
-    })
+    return scenario_from_dict(
+        {
+            "name": "grid40",
+            "time": {"t_final": 0.5, "dt": 0.01},
+            "agents": {
+                "count": 40,
+                "seed": 4,
+                "positions": {"around": "formation", "noise": 0.2},
+                "velocities": {"box": [[-1, -1], [1, 1]]},
+            },
+            "graph": {"kind": "ring"},
+            "formation": {"shape": "grid", "side": 2.0, "pairs": "graph"},
+            "obstacles": [{"center": [5.0, 3.0], "radius": 0.5, "detection_radius": 4.0}],
+            "reference": {"velocity": [0.5, 0.2], "gain": 1.0, "agents": [0]},
+        }
+    )
 
 
 # -- parameters ---------------------------------------------------------------
+
 
 def test_params_layout():
     sc = load_scenario("paper-b")
@@ -105,8 +135,12 @@ def test_params_layout():
 
 def test_unsupported_raise_not_implemented():
     sc = load_scenario("paper-a")
-    user = dataclasses.replace(sc, protocol=dataclasses.replace(
-        sc.protocol, kernel=UserKernel(lambda s, h: s, lambda s, h: 1.0 + 0 * s)))
+    user = dataclasses.replace(
+        sc,
+        protocol=dataclasses.replace(
+            sc.protocol, kernel=UserKernel(lambda s, h: s, lambda s, h: 1.0 + 0 * s)
+        ),
+    )
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(user)
     with pytest.raises(NotImplementedError):
@@ -118,6 +152,7 @@ def test_unsupported_raise_not_implemented():
 
 
 # -- right-hand side ----------------------------------------------------------
+
 
 def _random_states(sc, k, rng, spread=1.0):
     x = sc.positions + spread * rng.standard_normal((k,) + sc.positions.shape)
@@ -160,6 +195,7 @@ def test_rhs_threads_bit_identical(grid40):
 
 # -- whole runs ---------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", ["paper-a", "paper-b"])
 @pytest.mark.parametrize("method, t_final", [("rk4", 3.0), ("dopri5", 30.0)])
 def test_paper_runs_match(name, method, t_final):
@@ -193,11 +229,14 @@ def test_constant_reference_and_hairer_first_step():
 
 # -- events and failures ------------------------------------------------------
 
+
 def _into_obstacle(gamma=1e-6):
     """A square formation flying at 3 m/s straight into a large obstacle."""
     d = load_scenario("paper-a").to_dict()
-    d["agents"] = {"positions": [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]],
-                   "velocities": [[3.0, 0.0]] * 4}
+    d["agents"] = {
+        "positions": [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]],
+        "velocities": [[3.0, 0.0]] * 4,
+    }
     d["protocol"]["gamma"] = gamma
     d["obstacles"] = [{"center": [14.0, 2.0], "radius": 3.0, "detection_radius": 3.5}]
     return scenario_from_dict(d)
@@ -214,8 +253,10 @@ def test_obstacle_event_coarse_rk4(dt):
 def test_agent_event_dopri5_and_rk4():
     d = load_scenario("paper-a").to_dict()
     d["events"] = {"collision_distance": 1.5}
-    d["agents"] = {"positions": [[0.0, 0.0], [6.0, 0.0], [3.0, 4.0], [3.0, -4.0]],
-                   "velocities": [[3.0, 0.0], [-3.0, 0.0], [0.0, 0.0], [0.0, 0.0]]}
+    d["agents"] = {
+        "positions": [[0.0, 0.0], [6.0, 0.0], [3.0, 4.0], [3.0, -4.0]],
+        "velocities": [[3.0, 0.0], [-3.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+    }
     d["protocol"] = {"a": 0.01, "beta": 0.01}
     sc = scenario_from_dict(d)
     comp, ref, loop_c, loop_n = _pair(sc, "dopri5", 0.01, 5.0)
@@ -226,18 +267,27 @@ def test_agent_event_dopri5_and_rk4():
 
 
 def _two(pos, vel, h, obstacles=()):
-    return scenario_from_dict({
-        "name": "two", "time": {"t_final": 2.0, "dt": 0.5, "method": "rk4"},
-        "agents": {"positions": pos, "velocities": vel},
-        "graph": {"adjacency": [[0, 1], [1, 0]]},
-        "formation": {"distances": [[0, h], [h, 0]]}, "obstacles": list(obstacles)})
+    return scenario_from_dict(
+        {
+            "name": "two",
+            "time": {"t_final": 2.0, "dt": 0.5, "method": "rk4"},
+            "agents": {"positions": pos, "velocities": vel},
+            "graph": {"adjacency": [[0, 1], [1, 0]]},
+            "formation": {"distances": [[0, h], [h, 0]]},
+            "obstacles": list(obstacles),
+        }
+    )
 
 
 def test_event_on_the_chord_of_a_failed_step():
     # RK4 stage 1 lands exactly on the obstacle surface: f = inf there, the step fails,
     # and the driver finds the contact on the chord to that stage.
-    sc = _two([[7.0, 0.0], [7.0, 5.0]], [[2.0, 0.0], [2.0, 0.0]], 5.0,
-              [{"center": [10.0, 0.0], "radius": 2.5, "detection_radius": 3.5}])
+    sc = _two(
+        [[7.0, 0.0], [7.0, 5.0]],
+        [[2.0, 0.0], [2.0, 0.0]],
+        5.0,
+        [{"center": [10.0, 0.0], "radius": 2.5, "detection_radius": 3.5}],
+    )
     comp, ref, _, _ = _pair(sc, "rk4", 0.5, 2.0)
     assert ref.status == "event" and "chord" in ref.message
     _assert_same_run(comp, ref, tol=0.0)
@@ -265,6 +315,7 @@ def test_initial_nonfinite_and_max_steps():
 
 # -- batch and threads --------------------------------------------------------
 
+
 @pytest.mark.parametrize("method", ["rk4", "dopri5"])
 def test_batch_equals_loop_bit_for_bit(method):
     sc = load_scenario("paper-b")
@@ -279,7 +330,12 @@ def test_batch_equals_loop_bit_for_bit(method):
         got = full.solution(b)
         np.testing.assert_array_equal(got.y, one.y)
         assert (got.status, got.message, got.nfev, got.nsteps, got.nrejected) == (
-            one.status, one.message, one.nfev, one.nsteps, one.nrejected)
+            one.status,
+            one.message,
+            one.nfev,
+            one.nsteps,
+            one.nrejected,
+        )
         final = one.y[-1] if one.event is None else one.event.y
         np.testing.assert_array_equal(full.y_final[b], final)
         assert full.t_final[b] == (one.t[-1] if one.event is None else one.event.t)
@@ -296,6 +352,33 @@ def test_threaded_single_run_bit_identical(grid40):
     serial = C.solve_compiled(grid40, t_eval, y0, "rk4", dt=0.01, parallel=False)
     threaded = C.solve_compiled(grid40, t_eval, y0, "rk4", dt=0.01, parallel=True)
     np.testing.assert_array_equal(threaded.y, serial.y)
-    ref = solve(ClosedLoop(grid40), t_eval, y0, "rk4", dt=0.01,
-                events=ClosedLoop(grid40).events())
+    ref = solve(ClosedLoop(grid40), t_eval, y0, "rk4", dt=0.01, events=ClosedLoop(grid40).events())
     np.testing.assert_allclose(serial.y, ref.y, rtol=0, atol=1e-10)
+
+
+def test_pair_loop_compiles_to_packed_vector_code(tmp_path):
+    """The all-pairs kernel vectorises (error_model='numpy'): its machine code holds packed
+    double divisions (``divpd``, any vector width), not only scalar ones (``divsd``).
+
+    Numba disables inspection of code loaded from its cache, so this compiles afresh in a
+    subprocess with an empty cache directory.
+    """
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import re, numpy as np, formsim\n"
+        "from formsim import _compiled as c\n"
+        "sc = formsim.load_scenario('paper-b')\n"
+        "p = c.params_from_scenario(sc)\n"
+        "c.rhs(np.concatenate([sc.positions.ravel(), sc.velocities.ravel()]), p)\n"
+        "asm = c._rhs_ws.inspect_asm(c._rhs_ws.signatures[0])\n"
+        "print(len(re.findall(r'\\bv?divpd\\b', asm)))\n"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert int(res.stdout.split()[-1]) > 0
