@@ -61,10 +61,9 @@ def build_protocol(scenario: Scenario) -> Protocol:
     if p.cbf:
         d_min = p.option("cbf", "d_min")
         d_min = scenario.collision_distance if d_min is None else d_min
-        field = ObstacleField(scenario.obstacles, scenario.dim)
         return CBFFilter(
             nominal,
-            field,
+            paper.obstacle.field,
             margin=p.option("cbf", "margin"),
             d_min=d_min,
             k0=p.option("cbf", "k0"),
@@ -111,8 +110,7 @@ def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
             return c0 + t[..., None] * v0, np.broadcast_to(v0, t.shape + v0.shape)
         return c0 + ref.reference_displacement(t), ref.reference_velocity(t)
 
-    field = ObstacleField(scenario.obstacles, scenario.dim)
-    return OlfatiSaberTerm(d, field, leader, **opts)
+    return OlfatiSaberTerm(d, paper.obstacle.field, leader, **opts)
 
 
 def build_paper_protocol(scenario: Scenario) -> PaperProtocol:

@@ -32,9 +32,6 @@ class Saturated(Protocol):
         self.name = inner.name
         self.terms = inner.terms
 
-    def nominal(self, x, v, t=0.0):
-        return self.inner.control(x, v, t)
-
     def control(self, x, v, t=0.0):
         return saturate(self.inner.control(x, v, t), self.u_max, self.mode)
 
@@ -101,9 +98,6 @@ class CBFFilter(Protocol):
         self.terms = nominal.terms
         self.infeasible = 0
         self.calls = 0
-
-    def nominal(self, x, v, t=0.0):
-        return self.inner.control(x, v, t)
 
     def control_terms(self, x, v, t=0.0):
         return self.inner.control_terms(x, v, t)
