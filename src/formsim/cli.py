@@ -297,8 +297,10 @@ def bench(quick, json_path, cases):
 
 def _register_commands() -> None:
     from .sweep_cli import sweep
+    from .tune_cli import tune
 
     cli.add_command(sweep)
+    cli.add_command(tune)
 
 
 _register_commands()
