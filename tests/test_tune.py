@@ -352,3 +352,20 @@ def test_journal_storage_and_no_feasible_trial_exit_1(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and all(r["feasible"] == "False" for r in rows)
     assert all(float(r["constraint_events"]) == 1.0 for r in rows)
+
+
+def test_a_best_value_at_a_range_end_is_flagged(near):
+    from formsim.tune import TrialRecord, at_bounds
+
+    prob = make_problem(near, [A, BETA, "protocol.kernel=log-inverse-square,log-inverse"])
+
+    def rec(a, beta):
+        params = {"protocol.a": a, "protocol.beta": beta, "protocol.kernel": "log-inverse"}
+        return TrialRecord(0, "COMPLETE", 1.0, params, True, (0.0,), {}, None, None, None)
+
+    assert at_bounds(prob, rec(2.0, 3.0)) == []
+    msgs = at_bounds(prob, rec(29.0, 0.1))
+    assert len(msgs) == 2
+    assert "protocol.a (29) is at the upper end" in msgs[0]
+    assert "protocol.beta (0.1) is at the lower end" in msgs[1]
+    assert at_bounds(prob, None) == []

@@ -933,7 +933,7 @@ def _tuning_marks(ax, problem, done) -> None:
             color="0.3",
         )
         ax.annotate(
-            "not converged: ≥ 2·t_final",
+            "a run that did not converge scores ≥ 2·t_final",
             (0.0, 2 * t_final),
             xycoords=("axes fraction", "data"),
             xytext=(2, 2),
@@ -998,9 +998,9 @@ def tuning_history(problem, done, best, study_name: str) -> Figure:
     _tuning_marks(ax, problem, done)
     _value_scale(ax, val)
     ax.set_xlabel("trial")
-    ax.set_ylabel(f"{problem.objective_label} ({problem.statistic.text()})")
+    ax.set_ylabel(f"score: {problem.objective_label} ({problem.statistic.text()})")
     ax.set_title(f"optimisation history: study {study_name!r}, {len(done)} completed trials")
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="best", framealpha=0.9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig
@@ -1051,7 +1051,7 @@ def tuning_slice(problem, done, best, study_name: str) -> Figure:
         ax.set_xlabel(p.key)
         ax.grid(alpha=0.3)
         if k % ncol == 0:
-            ax.set_ylabel(f"{problem.objective_label} ({problem.statistic.text()})")
+            ax.set_ylabel(f"score: {problem.objective_label} ({problem.statistic.text()})")
     _value_scale(axes[0][0], val)
     for k in range(len(params), nrow * ncol):
         axes[k // ncol][k % ncol].set_visible(False)

@@ -1350,6 +1350,27 @@ def write_outputs(
     return files
 
 
+def at_bounds(problem: TuneProblem, best: TrialRecord | None, share: float = 0.02) -> list[str]:
+    """Messages for searched keys whose best value lies within ``share`` of its range's
+    ends (measured in log space for log ranges): the optimum may lie outside."""
+    if best is None:
+        return []
+    out = []
+    for p in problem.params:
+        if p.kind == "choice" or p.key not in best.params:
+            continue
+        v = best.params[p.key]
+        lo, hi, x = (np.log(p.low), np.log(p.high), np.log(v)) if p.log else (p.low, p.high, v)
+        frac = (x - lo) / (hi - lo)
+        if frac <= share or frac >= 1 - share:
+            end = "lower" if frac <= share else "upper"
+            out.append(
+                f"the best {p.key} ({v:.4g}) is at the {end} end of its range "
+                f"{p.text()}; the optimum may lie outside it, so widen the range"
+            )
+    return out
+
+
 def top_table(problem: TuneProblem, records: Sequence[TrialRecord], k: int = 5) -> list[str]:
     """A markdown table of the ``k`` best feasible trials."""
     ok = sorted(
@@ -1416,6 +1437,8 @@ def summary_lines(problem: TuneProblem, records, best, study_name: str, spec: st
             + ", ".join(f"`{k}` = {v!r}" for k, v in best.params.items())
             + ". Written to `best.toml`."
         )
+        for msg in at_bounds(problem, best):
+            lines += ["", f"Note: {msg}."]
         if not best.converged_all:
             lines.append("")
             lines.append(

@@ -156,7 +156,7 @@ def tune(
           postgresql://user:pass@db/optuna --study swarm --workers 4
     """
     from .cli import _parse_sets
-    from .tune import TuneError, top_table
+    from .tune import TuneError, at_bounds, top_table
     from .tune import tune as run_tune
 
     if not params:
@@ -193,11 +193,11 @@ def tune(
         )
         sys.exit(130)
     if not quiet:
-        _report(res, top_table)
+        _report(res, top_table, at_bounds)
     sys.exit(0 if res.best is not None else 1)
 
 
-def _report(res, top_table) -> None:
+def _report(res, top_table, at_bounds) -> None:
     p = res.problem
     recs = res.records
     added = res.n_after - res.n_before
@@ -223,6 +223,8 @@ def _report(res, top_table) -> None:
             f"  best: trial {b.number}, value {b.value:.6g}, converged in "
             f"{b.attrs.get('converged')}/{b.attrs.get('runs')} runs"
         )
+        for msg in at_bounds(p, b):
+            click.echo(f"  note: {msg}")
         if not b.converged_all:
             click.echo(
                 "  warning: no feasible trial converged in every run; best.toml holds "
