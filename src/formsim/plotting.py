@@ -943,6 +943,11 @@ def _tuning_marks(ax, problem, done) -> None:
         )
 
 
+def _ring(ax, x, y) -> None:
+    """The best feasible trial's marker."""
+    ax.scatter([x], [y], s=70, facecolors="none", edgecolors="tab:orange", lw=1.5, zorder=5)
+
+
 def _value_scale(ax, values) -> None:
     v = np.asarray(values, dtype=float)
     if v.size and np.all(v > 0) and v.max() / v.min() > 100:
@@ -986,15 +991,7 @@ def tuning_history(problem, done, best, study_name: str) -> Figure:
             zorder=4,
         )
     if best is not None:
-        ax.scatter(
-            [best.number],
-            [best.value],
-            s=70,
-            facecolors="none",
-            edgecolors="tab:orange",
-            lw=1.5,
-            zorder=5,
-        )
+        _ring(ax, best.number, best.value)
     _tuning_marks(ax, problem, done)
     _value_scale(ax, val)
     ax.set_xlabel("trial")
@@ -1038,15 +1035,7 @@ def tuning_slice(problem, done, best, study_name: str) -> Figure:
             bx = best.params[p.key]
             if p.kind == "choice":
                 bx = pos.get(repr(bx), np.nan)
-            ax.scatter(
-                [bx],
-                [best.value],
-                s=70,
-                facecolors="none",
-                edgecolors="tab:orange",
-                lw=1.5,
-                zorder=5,
-            )
+            _ring(ax, bx, best.value)
         _tuning_marks(ax, problem, done)
         ax.set_xlabel(p.key)
         ax.grid(alpha=0.3)

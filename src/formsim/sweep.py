@@ -39,7 +39,7 @@ from .errors import FormsimError, ScenarioError
 
 __all__ = ["GridAxis", "InitSpec", "SweepPlan", "SweepStats", "SweepError", "parse_grid",
            "parse_grid_option", "parse_init", "plan_sweep", "initial_state", "run_sweep",
-           "load_results", "read_manifest", "summarize", "write_summary",
+           "load_results", "read_manifest", "summarize", "write_summary", "scenario_data",
            "default_block_size", "DEFAULT_INIT"]
 
 FORMAT = 1
@@ -343,6 +343,31 @@ def _build(data: dict, overrides: Mapping, source: str):
         raise ScenarioError(exc.field, exc.reason, source) from None
 
 
+def scenario_data(scenario, sets: Mapping | None = None) -> tuple[dict, str]:
+    """The TOML data of ``scenario`` (a built-in name, a ``.toml`` path or a
+    :class:`~formsim.Scenario`) with the dotted-key ``sets`` applied, and its source name
+    for error messages. Shared by sweeps and tuning."""
+    from .scenario import Scenario, _read, _set_dotted
+
+    if isinstance(scenario, Scenario):
+        source = f"{scenario.name} (Scenario object)"
+        data = scenario.to_dict()
+    else:
+        text, source = _read(scenario)
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError("", f"not valid TOML ({exc}); check the syntax",
+                                source) from None
+    base = copy.deepcopy(data)
+    try:
+        for k, v in (sets or {}).items():
+            _set_dotted(base, k, v)
+    except FormsimError as exc:
+        raise ScenarioError(exc.field, exc.reason, source) from None
+    return base, source
+
+
 @dataclass(eq=False)
 class SweepPlan:
     """A validated sweep: the base scenario data, grid axes, samples, seed and init.
@@ -405,8 +430,6 @@ def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | N
     are dotted-key overrides applied to every point (before the grid's). Grid keys are
     applied to the scenario data as :func:`formsim.load_scenario` overrides would be.
     """
-    from .scenario import Scenario, _read
-
     axes = parse_grid(grid)
     if samples is not None:
         if isinstance(samples, bool) or not isinstance(samples, int | np.integer) \
@@ -423,28 +446,10 @@ def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | N
     init_spec = parse_init(init if init is not None else
                            (DEFAULT_INIT if samples is not None else "scenario"))
     sets = dict(sets or {})
-    if isinstance(scenario, Scenario):
-        source = f"{scenario.name} (Scenario object)"
-        data = scenario.to_dict()
-    else:
-        text, source = _read(scenario)
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError("", f"not valid TOML ({exc}); check the syntax",
-                                source) from None
     for a in axes:
         if a.key in sets:
             raise FormsimError(a.label, f"{a.key!r} is also set with --set; drop one")
-    base = copy.deepcopy(data)
-    if sets:
-        from .scenario import _set_dotted
-
-        try:
-            for k, v in sets.items():
-                _set_dotted(base, k, v)
-        except FormsimError as exc:
-            raise ScenarioError(exc.field, exc.reason, source) from None
+    base, source = scenario_data(scenario, sets)
     _build(base, {}, source)
     # Each axis on its own first, so that an error names the axis that caused it.
     for a in axes:

@@ -40,7 +40,6 @@ their gains. See ``docs/tuning.md``.
 
 from __future__ import annotations
 
-import copy
 import csv
 import hashlib
 import io
@@ -60,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FormsimError, ScenarioError
+from .errors import FormsimError
 
 __all__ = [
     "ParamSpec",
@@ -464,8 +463,7 @@ def make_problem(
     FormsimError
         Any bad input, naming the option.
     """
-    from .scenario import Scenario, _read, _set_dotted
-    from .sweep import _build, parse_init
+    from .sweep import _build, parse_init, scenario_data
 
     specs = [parse_param(p) for p in params]
     if not specs:
@@ -499,21 +497,7 @@ def make_problem(
             raise FormsimError(
                 f"--param {p.key}={p.spec}", f"{p.key!r} is also fixed with --set; drop one"
             )
-    if isinstance(scenario, Scenario):
-        source = f"{scenario.name} (Scenario object)"
-        data = scenario.to_dict()
-    else:
-        text, source = _read(scenario)
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError("", f"not valid TOML ({exc}); check the syntax", source) from None
-    base = copy.deepcopy(data)
-    try:
-        for k, v in sets.items():
-            _set_dotted(base, k, v)
-    except FormsimError as exc:
-        raise ScenarioError(exc.field, exc.reason, source) from None
+    base, source = scenario_data(scenario, sets)
     sc = _build(base, {}, source)
     # Each bound on its own, so that an error names the --param that caused it.
     for p in specs:
@@ -791,7 +775,6 @@ def _open_study(problem: TuneProblem, storage, name: str, spec: str):
             )
         study.set_user_attr(DEFINITION_ATTR, definition)
         study.set_user_attr("formsim.source", problem.source)
-        study.set_user_attr("formsim.scenario", problem.scenario.to_dict())
     elif have != json.loads(json.dumps(definition)):
         diff = [k for k in definition if have.get(k) != json.loads(json.dumps(definition[k]))]
         raise FormsimError(
