@@ -142,6 +142,7 @@ def test_bad_cli_input_exits_2_with_one_line(tmp_path):
         (["--param", A, "--init", "box:0:1"], "needs --samples"),
         (["--param", A, "--min-clearance", "0.5"], "no obstacles"),
         (["--param", A, "--storage", "study.db"], "--storage"),
+        (["--param", A, "--storage", "postgresql://u:p@127.0.0.1:1/db"], "database is up"),
         (["--param", A, "--trials", "-1"], "--trials"),
         (["--param", A, "--workers", "0"], "--workers"),
         ([], "--param"),
@@ -153,6 +154,7 @@ def test_bad_cli_input_exits_2_with_one_line(tmp_path):
         assert len(lines) == 1 and lines[0].startswith("error:"), (args, res.stderr)
         assert needle in lines[0], (args, lines[0])
         assert "Traceback" not in res.stderr
+    assert not (tmp_path / "t").exists()  # bad input writes nothing
 
 
 # -- scoring ---------------------------------------------------------------------------
@@ -369,3 +371,43 @@ def test_a_best_value_at_a_range_end_is_flagged(near):
     assert "protocol.a (29) is at the upper end" in msgs[0]
     assert "protocol.beta (0.1) is at the lower end" in msgs[1]
     assert at_bounds(prob, None) == []
+
+
+@pytest.mark.filterwarnings("ignore:XDG_RUNTIME_DIR is not set")
+def test_postgresql_storage_shared_by_workers_and_commands(near, tmp_path):
+    """A real PostgreSQL server (pgserver's bundled binaries), as several machines would
+    share: two workers, then a second command, on one study."""
+    import optuna
+    import pgserver
+
+    srv = pgserver.get_server(tmp_path / "pg", cleanup_mode="stop")
+    try:
+        url = srv.get_uri()
+        args = [
+            "tune",
+            str(near),
+            "--param",
+            A,
+            "--param",
+            BETA,
+            "--storage",
+            url,
+            "--study",
+            "shared",
+            "--out",
+            str(tmp_path / "t"),
+            "--no-plots",
+            "-q",
+        ]
+        for extra in (["--trials", "10", "--workers", "2"], ["--trials", "4"]):
+            res = formsim(*args, *extra)
+            assert res.returncode == 0, res.stderr
+        study = optuna.load_study(study_name="shared", storage=open_storage(url))
+        recs = trial_records(study)
+        assert [r.number for r in recs] == list(range(14))
+        assert {r.state for r in recs} == {"COMPLETE"}
+        assert not (tmp_path / "t" / "study.db").exists()  # the URL, not the default
+        with open(tmp_path / "t" / "trials.csv", newline="") as f:
+            assert len(list(csv.DictReader(f))) == 14
+    finally:
+        srv.cleanup()

@@ -737,8 +737,8 @@ def open_storage(spec: str):
         raise FormsimError(
             label,
             f"cannot open {spec}: {exc.__class__.__name__}: {exc}; "
-            "install the database driver (e.g. pip install "
-            "psycopg2-binary for PostgreSQL)",
+            "install the driver for this URL (pip install 'psycopg[binary]' for "
+            "postgresql://, pymysql for mysql+pymysql://)",
         ) from None
     except Exception as exc:  # noqa: BLE001 - SQLAlchemy raises many kinds
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
@@ -1079,9 +1079,9 @@ def tune(
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    out.mkdir(parents=True, exist_ok=True)
     st = open_storage(spec)
     the_study = _open_study(problem, st, name, spec)
+    out.mkdir(parents=True, exist_ok=True)
     n_before = len(the_study.trials)
     t0 = time.perf_counter()
     interrupted = False
