@@ -818,7 +818,6 @@ def _objective(problem: TuneProblem) -> Callable:
             trial.set_user_attr("error", str(exc))
             raise
         trial.set_user_attr("formsim", ev.attrs())
-        trial.set_user_attr("constraints", list(ev.constraints))
         for cname, c in zip(problem.constraint_names, ev.constraints, strict=True):
             trial.set_constraint(cname, c)
         return ev.value
@@ -922,11 +921,13 @@ class TrialRecord:
         return bool(a) and a.get("converged") == a.get("runs")
 
 
-def trial_records(study) -> list[TrialRecord]:
-    """Every trial of ``study``, in trial-number order."""
+def trial_records(study, constraint_names: Sequence[str] | None = None) -> list[TrialRecord]:
+    """Every trial of ``study``, in trial-number order; constraints in the order of
+    ``constraint_names`` (default: as stored)."""
     out = []
     for t in study.get_trials(deepcopy=False):
-        cons = tuple(float(c) for c in t.user_attrs.get("constraints", ()))
+        names = t.constraints if constraint_names is None else constraint_names
+        cons = tuple(float(t.constraints[n]) for n in names if n in t.constraints)
         complete = t.state.name == "COMPLETE"
         dur = None
         if t.datetime_start is not None and t.datetime_complete is not None:
@@ -1099,7 +1100,7 @@ def tune(
         error = exc
     wall = time.perf_counter() - t0
     the_study = optuna.load_study(study_name=name, storage=st)
-    records = trial_records(the_study)
+    records = trial_records(the_study, problem.constraint_names)
     best = best_record(records)
     files = write_outputs(the_study, problem, records, best, out, spec, plots=plots)
     result = TuneResult(
