@@ -270,11 +270,14 @@ def test_outputs_and_resume_grow_one_study(near, tmp_path):
     assert n_trials(out / "study.db") == {"COMPLETE": 7}
 
 
-def test_interrupted_study_resumes_in_the_same_storage(near, tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_interrupted_study_resumes_in_the_same_storage(near, tmp_path, workers):
+    """SIGINT to the command (workers get it forwarded) finishes the running trials,
+    leaves none RUNNING, exits 130; the same command then continues the study."""
     out = tmp_path / "t"
     args = ["tune", str(near), "--param", A, "--param", BETA, "--out", str(out), "-q"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "formsim", *args, "--trials", "100000"],
+        [sys.executable, "-m", "formsim", *args, "--trials", "100000", "--workers", workers],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -411,3 +414,17 @@ def test_postgresql_storage_shared_by_workers_and_commands(near, tmp_path):
             assert len(list(csv.DictReader(f))) == 14
     finally:
         srv.cleanup()
+
+
+def test_workers_from_a_script_without_a_main_guard(near, tmp_path):
+    """Workers are fresh interpreters: a plain script (no __main__ guard) can use them."""
+    script = tmp_path / "plain.py"
+    script.write_text(
+        "from formsim.tune import tune\n"
+        f"r = tune({str(near)!r}, [{A!r}], trials=6, workers=2, out={str(tmp_path / 't')!r},"
+        " plots=False)\n"
+        "print(r.n_after, sorted({x.state for x in r.records}))\n"
+    )
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split("\n")[0] == "6 ['COMPLETE']"

@@ -41,6 +41,7 @@ their gains. See ``docs/tuning.md``.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import json
@@ -681,6 +682,18 @@ def evaluate(problem: TuneProblem, values: Mapping[str, Any]) -> Evaluation:
 # -- storage ---------------------------------------------------------------------------
 
 
+def _sqlite_connect(path: str):
+    """An SQLite connection for the study file: wait up to 60 s for a lock (SQLite's
+    default is 5 s), and write-ahead logging, so that readers (every trial reads the
+    study) do not block the writer and a commit needs no fsync of the main file."""
+    import sqlite3
+
+    con = sqlite3.connect(path, timeout=60.0, check_same_thread=False)
+    con.execute("PRAGMA journal_mode=WAL")
+    con.execute("PRAGMA synchronous=NORMAL")
+    return con
+
+
 def _sqlite_path(url: str) -> Path | None:
     prefix = "sqlite:///"
     return Path(url[len(prefix) :]) if url.startswith(prefix) else None
@@ -706,8 +719,8 @@ def open_storage(spec: str):
     ``postgresql://...``, ``mysql+pymysql://...``) or ``journal:PATH``.
 
     RDB storages get a heartbeat, so that a trial whose process was killed is marked
-    failed when the study next runs. SQLite waits up to 60 s for a lock instead of
-    SQLite's default 5 s, so that worker processes sharing one file queue for it.
+    failed when the study next runs. SQLite files are opened by :func:`_sqlite_connect`
+    (60 s lock timeout, write-ahead logging).
     """
     import optuna
 
@@ -728,7 +741,7 @@ def open_storage(spec: str):
                 label, f"{sqlite} is a directory; name a file, e.g. sqlite:///out/study.db"
             )
         sqlite.parent.mkdir(parents=True, exist_ok=True)
-        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
+        kwargs["engine_kwargs"] = {"creator": functools.partial(_sqlite_connect, str(sqlite))}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -879,22 +892,6 @@ def _optimize(
             gc_after_trial=False,
         )
     return bool(got)
-
-
-def _worker_init(threads: int) -> None:
-    # The parent forwards a Ctrl-C as SIGUSR1, once; the terminal's own SIGINT to the
-    # process group is ignored so that a worker does not see two.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        import numba
-
-        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    except ImportError:  # pragma: no cover - numba is a dependency
-        pass
-
-
-def _worker(problem, spec, name, sampler_kind, seed, n_trials) -> bool:
-    return _optimize(problem, spec, name, sampler_kind, seed, n_trials, stop_signal=signal.SIGUSR1)
 
 
 # -- records -----------------------------------------------------------------------------
@@ -1142,66 +1139,89 @@ def _run_here(problem, spec, name, sampler, n_before, trials, progress) -> bool:
 
 
 def _run_workers(problem, spec, name, sampler, n_before, trials, workers, progress, study) -> bool:
-    """Run the trials in ``workers`` spawned processes; True if stopped by Ctrl-C."""
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+    """Run the trials in ``workers`` processes; True if stopped by Ctrl-C.
+
+    Each worker is ``python -m formsim._tune_worker PAYLOAD``, a fresh interpreter that
+    loads the pickled problem: unlike multiprocessing's spawn, it never re-imports the
+    caller's ``__main__``, so ``tune(workers=K)`` works from a script without a
+    ``__main__`` guard, from stdin and from Jupyter alike.
+    """
+    import pickle
+    import subprocess
+    import sys
+    import tempfile
 
     shares = [trials // workers + (i < trials % workers) for i in range(workers)]
     shares = [s for s in shares if s]
     threads = max(1, (os.cpu_count() or 1) // len(shares))
+    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+    pkg_root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
     bar = _bar(trials, progress)
-    pool = ProcessPoolExecutor(
-        len(shares),
-        mp_context=mp.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(threads,),
-    )
     stopping: list[int] = []
+    procs: list = []
 
     def forward(sig, frame):
         if stopping:  # a second Ctrl-C: abandon the running trials
             raise KeyboardInterrupt
         stopping.append(sig)
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            try:
-                os.kill(proc.pid, signal.SIGUSR1)
-            except OSError:
-                pass
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGUSR1)
 
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGINT, forward) if main else None
-    try:
-        futs = [
-            pool.submit(
-                _worker, problem, spec, name, sampler, _sampler_seed(problem.seed, n_before, i), n
-            )
-            for i, n in enumerate(shares)
-        ]
-        pending = set(futs)
-        while pending:
-            done, pending = wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
-            if progress:
-                n = len(study.get_trials(deepcopy=False)) - n_before
-                bar.update(max(0, min(trials, n) - bar.n))
-            for f in done:
-                exc = f.exception()
-                if exc is not None:
-                    raise TuneError(
-                        f"a worker process failed: {type(exc).__name__}: "
-                        f"{exc}; the finished trials are kept, rerun to "
-                        "continue"
-                    ) from exc
-    except BaseException:
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
-        bar.close()
-    pool.shutdown(wait=True)
+    with tempfile.TemporaryDirectory(prefix="formsim-tune-") as tmp:
+        try:
+            logs = []
+            for i, n in enumerate(shares):
+                payload = Path(tmp) / f"worker-{i}.pkl"
+                seed = _sampler_seed(problem.seed, n_before, i)
+                payload.write_bytes(pickle.dumps((problem, spec, name, sampler, seed, n)))
+                log = open(Path(tmp) / f"worker-{i}.err", "w+b")  # noqa: SIM115
+                logs.append(log)
+                procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "formsim._tune_worker", str(payload)],
+                        stdin=subprocess.DEVNULL,
+                        stdout=subprocess.DEVNULL,
+                        stderr=log,
+                        env=env,
+                    )
+                )
+            while any(p.poll() is None for p in procs):
+                time.sleep(0.5)
+                if progress:
+                    n = len(study.get_trials(deepcopy=False)) - n_before
+                    bar.update(max(0, min(trials, n) - bar.n))
+                for i, p in enumerate(procs):
+                    if p.poll() not in (None, 0):
+                        raise TuneError(
+                            f"worker {i} failed (exit {p.returncode}): "
+                            f"{_last_line(logs[i])}; the finished trials are "
+                            "kept, rerun to continue"
+                        )
+        except BaseException:
+            for p in procs:
+                if p.poll() is None:
+                    p.terminate()
+            for p in procs:
+                p.wait()
+            raise
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
+            bar.close()
+            for log in logs:
+                log.close()
     return bool(stopping)
+
+
+def _last_line(log) -> str:
+    log.flush()
+    log.seek(0)
+    lines = [ln for ln in log.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+    return lines[-1].strip() if lines else "no message"
 
 
 # -- outputs ----------------------------------------------------------------------------------
