@@ -12,13 +12,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from formsim import _compiled as C
+from formsim.backends import dense as C
 from formsim import load_scenario
 from formsim.integrate import solve
 from formsim.integrate.driver import output_grid
 from formsim.potentials import UserKernel
 from formsim.scenario import scenario_from_dict
-from formsim.simulate import ClosedLoop
+from formsim.dynamics import ClosedLoop
 
 
 def _state(sc) -> np.ndarray:
@@ -369,7 +369,7 @@ def test_pair_loop_compiles_to_packed_vector_code(tmp_path):
 
     code = (
         "import re, numpy as np, formsim\n"
-        "from formsim import _compiled as c\n"
+        "from formsim.backends import dense as c\n"
         "sc = formsim.load_scenario('paper-b')\n"
         "p = c.params_from_scenario(sc)\n"
         "c.rhs(np.concatenate([sc.positions.ravel(), sc.velocities.ravel()]), p)\n"

@@ -14,7 +14,8 @@ from scipy.integrate import solve_ivp
 import formsim as fs
 from formsim import FormsimError
 from formsim.scenario import builtin_text, load_scenario, scenario_from_dict
-from formsim.simulate import ClosedLoop, build_protocol
+from formsim.dynamics import ClosedLoop
+from formsim.protocols.build import build_protocol
 
 METRIC_KEYS = {
     "formation_error",

@@ -13,8 +13,8 @@ from formsim import FormsimError, Obstacle, simulate
 from formsim.obstacles import ObstacleField
 from formsim.protocols.terms import ObstacleAvoidanceTerm
 from formsim.scenario import scenario_from_dict
-from formsim.simulate import ClosedLoop
-from formsim.sparse import SparseSwarm, Stepper, rhs, rk4_step, simulate_sparse
+from formsim.dynamics import ClosedLoop
+from formsim.backends.sparse import SparseSwarm, Stepper, rhs, rk4_step, simulate_sparse
 
 KERNELS = ("log-inverse-square", "log-inverse")
 GAINS = {"a": 2.5, "beta": 15.0, "gamma": 4.0}

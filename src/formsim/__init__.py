@@ -4,17 +4,21 @@ Implements Wang & Li, *Formation Control and Obstacle Avoidance for a Class of
 Second-Order Multiagent Systems with Directed Topology*, Math. Probl. Eng. 2020.
 """
 
+from . import _moved
 from .errors import FormsimError, FormsimWarning, ScenarioError
-from .formation import Formation
-from .graph import Graph
-from .obstacles import Obstacle
-from .potentials import LogInverse, LogInverseSquare, UserKernel
+from .model.formation import Formation
+from .model.graph import Graph
+from .model.obstacles import Obstacle
+from .model.potentials import LogInverse, LogInverseSquare, UserKernel
 from .protocols import PaperProtocol
 from .results import BatchResult, Result
 from .scenario import Scenario, builtin_names, load_scenario
-from .simulate import build_protocol, simulate, simulate_batch
+from .protocols.build import build_protocol
+from .simulate import simulate, simulate_batch
 
 __version__ = "0.1.0"
+
+_moved.install()
 
 __all__ = [
     "FormsimError",

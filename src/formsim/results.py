@@ -81,8 +81,8 @@ class Result:
         return self.status == "ok"
 
     def plot(self, kind: str = "paths", **kwargs):
-        """Draw one of the standard figures; see :mod:`formsim.plotting`."""
-        from . import plotting
+        """Draw one of the standard figures; see :mod:`formsim.outputs.plotting`."""
+        from .outputs import plotting
 
         return plotting.plot(self, kind, **kwargs)
 

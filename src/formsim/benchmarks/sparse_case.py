@@ -53,7 +53,7 @@ import tracemalloc
 import numba
 import numpy as np
 
-from formsim.sparse import SparseSwarm, Stepper
+from formsim.backends.sparse import SparseSwarm, Stepper
 
 GAINS = {"a": 2.5, "beta": 15.0, "gamma": 4.0}
 K = 6
@@ -139,9 +139,9 @@ def cold_compile_times() -> dict:
 def dense_reference_error(n: int = 1000) -> float:
     """Max relative difference of one sparse RK4 step from the dense numpy reference."""
     from formsim.integrate.rk import RK4
-    from formsim.obstacles import Obstacle, ObstacleField
-    from formsim.potentials import get_kernel
-    from formsim.protocols.terms import FormationTerm, ObstacleAvoidanceTerm, VelocityConsensusTerm
+    from formsim.model.obstacles import Obstacle, ObstacleField
+    from formsim.model.potentials import get_kernel
+    from formsim.protocols.paper import FormationTerm, ObstacleAvoidanceTerm, VelocityConsensusTerm
 
     pts, (c, r, big_r), x0, v0 = make_case(n, seed=2)
     sw = SparseSwarm.from_template(pts, K, obstacles=(c, r, big_r), **GAINS)

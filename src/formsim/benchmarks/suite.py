@@ -78,7 +78,7 @@ def case_paper_b(quick: bool = False) -> dict:
         lambda: simulate(sc, backend="numba", rtol=tol_ours, atol=tol_ours), reps
     )
     # Like for like with solve_ivp: integrate and sample the output grid, nothing else.
-    from .._compiled import solve_compiled
+    from ..backends.dense import solve_compiled
     from ..integrate.driver import output_grid
 
     t_eval = output_grid(sc.time.t_final, sc.time.dt)
@@ -152,7 +152,7 @@ def compile_time() -> float:
 
 def case_pairs(quick: bool = False) -> dict:
     """(b) all-pairs scaling: formsim's compiled right-hand side vs a bare pair kernel."""
-    from .. import _compiled
+    from ..backends import dense as _compiled
     from ..scenario import scenario_from_dict
 
     sizes = (4, 16, 64, 256, 1024) if quick else (4, 16, 64, 256, 1024, 4096)

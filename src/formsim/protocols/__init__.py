@@ -2,10 +2,11 @@
 
 from .base import Protocol, Term
 from .filters import CBFFilter, Saturated, saturate
-from .linear import LinearConsensusTerm, consensus_gain_margin
+from .linear_consensus import LinearConsensusTerm, consensus_gain_margin
 from .olfati_saber import OlfatiSaberTerm
-from .paper import PaperProtocol, SumProtocol
-from .terms import (
+from .base import SumProtocol
+from .paper import PaperProtocol
+from .paper import (
     FormationTerm,
     ObstacleAvoidanceTerm,
     ReferenceVelocityTerm,

@@ -50,3 +50,25 @@ class Protocol(ABC):
     @abstractmethod
     def lyapunov(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The protocol's energy/Lyapunov candidate, shape ``(...)``."""
+
+
+class SumProtocol(Protocol):
+    """A protocol that is a plain sum of terms, with the paper's V (eq. 17) as its energy.
+
+    Used for the rival protocols so that every protocol is measured by the same ``V``.
+
+    Parameters
+    ----------
+    name
+        The protocol's name.
+    terms
+        Its terms.
+    energy
+        A :class:`PaperProtocol` whose ``lyapunov`` gives ``V``.
+    """
+
+    def __init__(self, name: str, terms, energy: "Protocol"):
+        self.name, self.terms, self._energy = name, tuple(terms), energy
+
+    def lyapunov(self, x, v):
+        return self._energy.lyapunov(x, v)

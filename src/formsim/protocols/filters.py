@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..obstacles import ObstacleField
+from ..model.obstacles import ObstacleField
 from .base import Protocol
 
 __all__ = ["saturate", "Saturated", "CBFFilter"]

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..obstacles import ObstacleField
+from ..model.obstacles import ObstacleField
 from .base import Term
 
 __all__ = ["sigma_norm", "sigma_grad", "bump", "phi", "OlfatiSaberTerm"]

@@ -1,29 +1,35 @@
-"""Scenarios: validated, immutable descriptions of one simulation, and their TOML form.
+"""Scenarios: validated, immutable descriptions of one simulation.
 
-A scenario file is TOML (see ``docs/scenarios.md``). :func:`load_scenario` takes a
-built-in name (``paper-a``, ``paper-b``, ...) or a path, applies dotted-key
-overrides, and returns a :class:`Scenario`. Unknown keys are errors that name the
-nearest valid key; every error names the file, the key path and the fix.
+:func:`scenario_from_dict` validates plain data in the TOML schema
+(:mod:`formsim.scenario.schema`) and builds a :class:`Scenario`; every error names
+the key path and the fix. Files and built-ins are read by :mod:`formsim.scenario.files`.
 """
 
 from __future__ import annotations
 
 import copy
-import difflib
-import tomllib
 from dataclasses import dataclass, field, replace
-from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._validate import real_array, real_scalar
-from .errors import FormsimError, ScenarioError
-from .formation import SHAPES, Formation, shape_points
-from .graph import KINDS, Graph
-from .obstacles import Obstacle
-from .potentials import KERNELS
+from ..checks import real_array
+from ..errors import FormsimError, ScenarioError
+from ..model.formation import SHAPES, Formation, shape_points
+from ..model.graph import KINDS, Graph
+from ..model.obstacles import Obstacle
+from ..model.potentials import KERNELS
+from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
+from .schema import (
+    GENERATOR_KEYS,
+    SCHEMA,
+    _integer,
+    _number,
+    _require,
+    _string,
+    check_keys,
+    unknown_key,
+)
 
 __all__ = [
     "Scenario",
@@ -31,76 +37,11 @@ __all__ = [
     "ProtocolConfig",
     "Actuator",
     "Reference",
-    "load_scenario",
     "scenario_from_dict",
-    "builtin_names",
-    "builtin_text",
+    "check_start",
 ]
 
 METHOD_NAMES = ("rk4", "dopri5")
-
-PROTOCOL_NAMES = ("paper", "linear-consensus", "olfati-saber")
-# Parameters of the rival protocols: (default, must be positive). ``None``: derived.
-PROTOCOL_OPTIONS = {
-    "linear-consensus": {"k_p": (1.0, True), "k_v": (2.0, True)},
-    "olfati-saber": {
-        "d": (None, True),
-        "ratio": (1.2, True),
-        "beta_ratio": (0.6, True),
-        "eps": (0.1, True),
-        "a": (5.0, True),
-        "b": (5.0, True),
-        "h_alpha": (0.2, True),
-        "h_beta": (0.9, True),
-        "c1_alpha": (3.0, True),
-        "c1_beta": (20.0, True),
-        "c1_gamma": (5.0, True),
-        "c2_alpha": (None, True),
-        "c2_beta": (None, True),
-        "c2_gamma": (None, True),
-    },
-    "cbf": {"margin": (0.1, False), "d_min": (None, False), "k0": (4.0, True), "k1": (4.0, True)},
-}
-
-# The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
-SCHEMA: dict[str, Any] = {
-    "name": None,
-    "description": None,
-    "time": {
-        "t_final": None,
-        "dt": None,
-        "method": None,
-        "rtol": None,
-        "atol": None,
-        "max_steps": None,
-    },
-    "agents": {"positions": None, "velocities": None, "count": None, "dim": None, "seed": None},
-    "graph": {"adjacency": None, "edges": None, "kind": None, "weight": None},
-    "formation": {
-        "distances": None,
-        "template": None,
-        "shape": None,
-        "side": None,
-        "columns": None,
-        "angle": None,
-        "pairs": None,
-    },
-    "protocol": {
-        "name": None,
-        "a": None,
-        "beta": None,
-        "gamma": None,
-        "kernel": None,
-        **{proto: dict.fromkeys(opts) for proto, opts in PROTOCOL_OPTIONS.items()},
-    },
-    "actuator": {"u_max": None, "saturation": None},
-    "obstacles": [{"center": None, "radius": None, "detection_radius": None}],
-    "reference": {"velocity": None, "times": None, "gain": None, "agents": None},
-    "events": {"collision_distance": None},
-    "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
-}
-GENERATOR_KEYS = {"box": None, "around": None, "noise": None, "center": None}
-
 
 @dataclass(frozen=True)
 class TimeConfig:
@@ -230,7 +171,7 @@ class Scenario:
                     name,
                     f"must have shape {self.n} x {self.dim}, got {arr.shape[0]} x {arr.shape[1]}",
                 )
-        _check_start(x, self.obstacles, self.collision_distance)
+        check_start(x, self.obstacles, self.collision_distance)
         x.setflags(write=False)
         v.setflags(write=False)
         return replace(self, positions=x, velocities=v)
@@ -303,192 +244,6 @@ class Scenario:
         import tomli_w
 
         return tomli_w.dumps(self.to_dict())
-
-
-# -- loading ---------------------------------------------------------------
-
-
-def builtin_names() -> list[str]:
-    """Names of the scenarios shipped with formsim."""
-    files = resources.files("formsim.scenarios")
-    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
-
-
-def builtin_text(name: str) -> str:
-    """The TOML text of a built-in scenario."""
-    if name not in builtin_names():
-        raise ScenarioError(
-            "",
-            f"no built-in scenario named {name!r}; "
-            f"choose one of {builtin_names()} or give a path to a .toml file",
-        )
-    return resources.files("formsim.scenarios").joinpath(f"{name}.toml").read_text("utf-8")
-
-
-def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
-    """Load a built-in scenario by name, or a TOML file by path.
-
-    Parameters
-    ----------
-    name_or_path
-        A name from :func:`builtin_names` or a path to a ``.toml`` file.
-    overrides
-        Dotted keys to values, applied before validation, e.g.
-        ``{"time.rtol": 1e-10, "protocol.a": 1.0, "obstacles[0].radius": 2.0}``.
-
-    Raises
-    ------
-    ScenarioError
-        For a missing or unreadable file, invalid TOML, an unknown key, or an
-        invalid value; the message names the file and the key path.
-    """
-    text, source = _read(name_or_path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError("", f"not valid TOML ({exc}); check the syntax", source) from None
-    if not data:
-        raise ScenarioError("", "the file is empty; start from `formsim show paper-b`", source)
-    try:
-        for key, value in (overrides or {}).items():
-            _set_dotted(data, key, value)
-        return scenario_from_dict(data)
-    except ScenarioError as exc:
-        raise ScenarioError(exc.field, exc.reason, source) from None
-    except FormsimError as exc:
-        raise ScenarioError(exc.field, exc.reason, source) from None
-
-
-def _read(name_or_path) -> tuple[str, str]:
-    s = str(name_or_path)
-    if isinstance(name_or_path, str) and "/" not in s and not s.endswith(".toml"):
-        if s in builtin_names():
-            return builtin_text(s), f"{s} (built-in)"
-        raise ScenarioError(
-            "",
-            f"no built-in scenario named {s!r} and no such file; "
-            f"choose one of {builtin_names()} or give a path to a .toml file",
-        )
-    path = Path(s)
-    if path.is_dir():
-        raise ScenarioError("", "is a directory; give the path of a .toml scenario file", s)
-    if not path.exists():
-        raise ScenarioError(
-            "", "no such file; check the path, or run `formsim list` for the built-in names", s
-        )
-    try:
-        return path.read_text("utf-8"), path.name
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(
-            "", f"cannot read the file ({exc.__class__.__name__}); give a UTF-8 TOML file", s
-        ) from None
-
-
-def _unknown(key: str, valid, where: str) -> ScenarioError:
-    near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
-    hint = f"did you mean '{near[0]}'?" if near else f"valid keys: {', '.join(sorted(valid))}"
-    return ScenarioError(f"{where}{key}" if where else key, f"unknown key; {hint}")
-
-
-def _check_keys(data: dict, schema: dict, where: str = "") -> None:
-    for key, value in data.items():
-        if key not in schema:
-            raise _unknown(key, schema, where)
-        sub = schema[key]
-        path = f"{where}{key}"
-        if isinstance(sub, dict):
-            if not isinstance(value, dict):
-                raise ScenarioError(path, f"must be a table ([{path}]), got {type(value).__name__}")
-            _check_keys(value, sub, path + ".")
-        elif isinstance(sub, list):
-            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-                raise ScenarioError(path, f"must be an array of tables ([[{path}]])")
-            for i, item in enumerate(value):
-                _check_keys(item, sub[0], f"{path}[{i}].")
-
-
-def _set_dotted(data: dict, key: str, value) -> None:
-    """Set ``data[a][b][i]...`` from ``"a.b[i]..."`` (or ``a.b.i``), checking the schema."""
-    parts: list[str | int] = []
-    for piece in key.replace("]", "").replace("[", ".").split("."):
-        if piece == "":
-            raise ScenarioError(key, "malformed key; write it as section.key, e.g. time.rtol")
-        parts.append(int(piece) if piece.isdigit() else piece)
-    node: Any = data
-    schema: Any = SCHEMA
-    for i, part in enumerate(parts):
-        last = i == len(parts) - 1
-        where = ".".join(str(p) for p in parts[:i])
-        if isinstance(part, int):
-            if not isinstance(node, list) or not isinstance(schema, list):
-                raise ScenarioError(key, f"'{where}' is not an array of tables")
-            if part >= len(node):
-                raise ScenarioError(
-                    key, f"index {part} is out of range: '{where}' has {len(node)} entries"
-                )
-            schema = schema[0]
-            if last:
-                node[part] = value
-            else:
-                node = node[part]
-            continue
-        if not isinstance(schema, dict) or part not in schema:
-            raise _unknown(
-                part, schema if isinstance(schema, dict) else {}, (where + ".") if where else ""
-            )
-        schema = schema[part]
-        if last:
-            node[part] = value
-        else:
-            if part not in node:
-                node[part] = [] if isinstance(schema, list) else {}
-            node = node[part]
-
-
-def _require(d: dict, key: str, where: str):
-    if key not in d:
-        raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
-    return d[key]
-
-
-def _number(
-    d: dict, key: str, where: str, default=None, *, positive=False, nonnegative=False
-) -> float:
-    if key not in d:
-        if default is None:
-            raise ScenarioError(f"{where}.{key}", "missing required key")
-        return default
-    return real_scalar(f"{where}.{key}", d[key], positive=positive, nonnegative=nonnegative)
-
-
-def _integer(d: dict, key: str, where: str, default: int | None = None, minimum: int = 0) -> int:
-    if key not in d:
-        if default is None:
-            raise ScenarioError(f"{where}.{key}", "missing required key")
-        return default
-    val = d[key]
-    if isinstance(val, bool) or not isinstance(val, int):
-        raise ScenarioError(f"{where}.{key}", f"expected an integer, got {val!r}")
-    if val < minimum:
-        raise ScenarioError(f"{where}.{key}", f"({val}) must be >= {minimum}")
-    return val
-
-
-def _string(d: dict, key: str, where: str, default: str | None = None, choices=None) -> str:
-    if key not in d:
-        if default is None:
-            raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
-        return default
-    val = d[key]
-    if not isinstance(val, str):
-        raise ScenarioError(f"{where}.{key}" if where else key, f"expected a string, got {val!r}")
-    if choices is not None and val not in choices:
-        near = difflib.get_close_matches(val, list(choices), n=1, cutoff=0.5)
-        hint = f"did you mean {near[0]!r}? " if near else ""
-        raise ScenarioError(
-            f"{where}.{key}", f"unknown value {val!r}; {hint}choose one of {', '.join(choices)}"
-        )
-    return val
 
 
 def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:
@@ -581,7 +336,7 @@ def _generate(
         )
     for key in spec:
         if key not in GENERATOR_KEYS:
-            raise _unknown(key, GENERATOR_KEYS, where + ".")
+            raise unknown_key(key, GENERATOR_KEYS, where + ".")
     if "box" in spec:
         box = real_array(f"{where}.box", spec["box"], ndim=2)
         if box.shape != (2, dim):
@@ -724,7 +479,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError("", "a scenario must be a table of sections")
     data = copy.deepcopy(data)
-    _check_keys(data, SCHEMA)
+    check_keys(data, SCHEMA)
     name = _string(data, "name", "")
     description = data.get("description", "")
     if not isinstance(description, str):
@@ -802,7 +557,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
     msec = data.get("metrics", {})
     ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
     vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
-    _check_start(positions, obstacles, collision_distance)
+    check_start(positions, obstacles, collision_distance)
     positions.setflags(write=False)
     velocities.setflags(write=False)
     return Scenario(
@@ -824,7 +579,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
     )
 
 
-def _check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
+def check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
     for k, ob in enumerate(obstacles):
         clear = ob.clearance(x)
         i = int(np.argmin(clear))

@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from ._validate import square_matrix
-from .errors import FormsimError, FormsimWarning
+from ..checks import square_matrix
+from ..errors import FormsimError, FormsimWarning
 
 __all__ = ["Graph"]
 

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import formation_error_series
-from .output import write_run
-from .scenario import load_scenario
-from .simulate import simulate
+from ..metrics import formation_error_series
+from .files import write_run
+from ..scenario import load_scenario
+from ..simulate import simulate
 
 __all__ = ["write_report"]
 
@@ -142,7 +142,7 @@ def _render(results: dict, long) -> str:
     ra, rb, rt = results["paper-a"], results["paper-b"], results["paper-b-tracking"]
     ev = _evidence(ra)
     tc = ra.scenario.time
-    from . import __version__
+    from .. import __version__
 
     L = [
         "# Reproduction of Wang & Li 2020, Section 5",

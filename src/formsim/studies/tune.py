@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FormsimError
+from ..errors import FormsimError
 
 __all__ = [
     "ParamSpec",
@@ -630,7 +630,7 @@ def evaluate(problem: TuneProblem, values: Mapping[str, Any]) -> Evaluation:
     Runs the scenario with ``values`` applied from every initial state of the problem as
     one :func:`formsim.simulate_batch` call, and scores it as the module docstring says.
     """
-    from .simulate import simulate_batch
+    from ..simulate import simulate_batch
 
     sc = problem.scenario_for(values)
     x0, v0 = _initial_states(problem, sc)
@@ -1141,7 +1141,7 @@ def _run_here(problem, spec, name, sampler, n_before, trials, progress) -> bool:
 def _run_workers(problem, spec, name, sampler, n_before, trials, workers, progress, study) -> bool:
     """Run the trials in ``workers`` processes; True if stopped by Ctrl-C.
 
-    Each worker is ``python -m formsim._tune_worker PAYLOAD``, a fresh interpreter that
+    Each worker is ``python -m formsim.studies.tune_worker PAYLOAD``, a fresh interpreter that
     loads the pickled problem: unlike multiprocessing's spawn, it never re-imports the
     caller's ``__main__``, so ``tune(workers=K)`` works from a script without a
     ``__main__`` guard, from stdin and from Jupyter alike.
@@ -1182,7 +1182,7 @@ def _run_workers(problem, spec, name, sampler, n_before, trials, workers, progre
                 logs.append(log)
                 procs.append(
                     subprocess.Popen(
-                        [sys.executable, "-m", "formsim._tune_worker", str(payload)],
+                        [sys.executable, "-m", "formsim.studies.tune_worker", str(payload)],
                         stdin=subprocess.DEVNULL,
                         stdout=subprocess.DEVNULL,
                         stderr=log,
@@ -1340,7 +1340,7 @@ def write_outputs(
     _atomic_write(out / "trials.csv", lambda f: f.write(data))
     files.append(out / "trials.csv")
     if plots:
-        from .plotting import tuning_history, tuning_slice
+        from ..outputs.plotting import tuning_history, tuning_slice
 
         done = [r for r in records if r.value is not None]
         if done:

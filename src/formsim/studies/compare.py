@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FormsimError
-from .metrics import formation_error_series
-from .scenario import PROTOCOL_NAMES, Scenario, scenario_from_dict
-from .simulate import simulate
+from ..errors import FormsimError
+from ..metrics import formation_error_series
+from ..protocols.build import PROTOCOL_NAMES
+from ..scenario import Scenario, scenario_from_dict
+from ..simulate import simulate
 
 __all__ = ["COLUMNS", "compare", "write_comparison", "parse_protocols"]
 
@@ -167,7 +168,7 @@ def write_comparison(results: dict, out: Path, *, plots: bool = True) -> list[di
 def _figures(results: dict, out: Path) -> None:
     from matplotlib.figure import Figure
 
-    from .plotting import plot
+    from ..outputs.plotting import plot
 
     names = list(results)
     k = len(names)

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FormsimError, ScenarioError
+from ..errors import FormsimError, ScenarioError
 
 __all__ = ["GridAxis", "InitSpec", "SweepPlan", "SweepStats", "SweepError", "parse_grid",
            "parse_grid_option", "parse_init", "plan_sweep", "initial_state", "run_sweep",
@@ -303,7 +303,7 @@ def initial_state(scenario, init, seed: int, point: int, sample: int
     agents within ``events.collision_distance``) is redrawn from the same generator, up
     to 1000 times, so the distribution is conditioned on a valid start.
     """
-    from .scenario import _check_start
+    from ..scenario import check_start
 
     init = parse_init(init)
     if init.kind == "scenario":
@@ -312,7 +312,7 @@ def initial_state(scenario, init, seed: int, point: int, sample: int
     for _ in range(MAX_DRAWS):
         x0, v0 = _draw(scenario, init, rng)
         try:
-            _check_start(x0, scenario.obstacles, scenario.collision_distance)
+            check_start(x0, scenario.obstacles, scenario.collision_distance)
         except ScenarioError:
             continue
         return x0, v0
@@ -332,12 +332,12 @@ def _jsonable(obj):
 
 
 def _build(data: dict, overrides: Mapping, source: str):
-    from .scenario import _set_dotted, scenario_from_dict
+    from ..scenario import scenario_from_dict, set_dotted
 
     d = copy.deepcopy(data)
     try:
         for key, value in overrides.items():
-            _set_dotted(d, key, value)
+            set_dotted(d, key, value)
         return scenario_from_dict(d)
     except FormsimError as exc:
         raise ScenarioError(exc.field, exc.reason, source) from None
@@ -347,13 +347,13 @@ def scenario_data(scenario, sets: Mapping | None = None) -> tuple[dict, str]:
     """The TOML data of ``scenario`` (a built-in name, a ``.toml`` path or a
     :class:`~formsim.Scenario`) with the dotted-key ``sets`` applied, and its source name
     for error messages. Shared by sweeps and tuning."""
-    from .scenario import Scenario, _read, _set_dotted
+    from ..scenario import Scenario, read_source, set_dotted
 
     if isinstance(scenario, Scenario):
         source = f"{scenario.name} (Scenario object)"
         data = scenario.to_dict()
     else:
-        text, source = _read(scenario)
+        text, source = read_source(scenario)
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
@@ -362,7 +362,7 @@ def scenario_data(scenario, sets: Mapping | None = None) -> tuple[dict, str]:
     base = copy.deepcopy(data)
     try:
         for k, v in (sets or {}).items():
-            _set_dotted(base, k, v)
+            set_dotted(base, k, v)
     except FormsimError as exc:
         raise ScenarioError(exc.field, exc.reason, source) from None
     return base, source
@@ -414,7 +414,7 @@ class SweepPlan:
 
     def definition(self) -> dict:
         """What a resumed sweep must match (JSON data)."""
-        from . import __version__
+        from .. import __version__
 
         return {"format": FORMAT, "formsim_version": __version__,
                 "scenario_sha256": self.scenario_sha256(),
@@ -545,7 +545,7 @@ def _list_column(arr: np.ndarray):
 def _segment_table(task: dict, seg: tuple, schema):
     import pyarrow as pa
 
-    from .simulate import simulate_batch
+    from ..simulate import simulate_batch
 
     point, values, scenario, s0, s1 = seg
     states = [initial_state(scenario, task["init"], task["seed"], point, s)
@@ -596,7 +596,7 @@ def _run_block(task: dict) -> dict:
 
 def _warm(scenario) -> int:
     """Import the engine in a worker and run one short run (pays any JIT compile)."""
-    from .simulate import simulate_batch
+    from ..simulate import simulate_batch
 
     simulate_batch(scenario, scenario.positions[None], scenario.velocities[None])
     return os.getpid()
@@ -604,7 +604,7 @@ def _warm(scenario) -> int:
 
 def _time_one_run(plan: SweepPlan) -> float:
     """Seconds per run, from timed runs at the first and last grid points (after a warm-up)."""
-    from .simulate import simulate_batch
+    from ..simulate import simulate_batch
 
     times = []
     for i, p in enumerate(dict.fromkeys((0, plan.n_points - 1))):

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .results import Result
+from .. import __version__
+from ..results import Result
 
 __all__ = ["summary_dict", "write_run", "SUMMARY_KEYS"]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from .errors import FormsimError
+from ..errors import FormsimError
 
 GRID_HELP = ("Sweep a scenario key: KEY=START:STOP:COUNT (linear, inclusive), "
              "KEY=log:START:STOP:COUNT, or KEY=V1,V2,... (repeatable; the grid is the "
@@ -60,8 +60,8 @@ def sweep(scenario, grids, sets, samples, seed, init, workers, scheduler, block_
       formsim sweep paper-b --grid protocol.gamma=log:0.1:10:5 --samples 100 --seed 1
       formsim sweep paper-b --samples 1000 --scheduler tcp://head:8786 --out mc
     """
-    from .cli import _parse_sets
-    from .sweep import SweepError, parse_grid_option, run_sweep
+    from . import _parse_sets
+    from ..studies.sweep import SweepError, parse_grid_option, run_sweep
 
     if samples is None:
         if seed is not None:

@@ -6,8 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._validate import real_array, real_scalar
-from .errors import FormsimError
+from ..checks import real_array, real_scalar
+from ..errors import FormsimError
 
 __all__ = ["Obstacle", "ObstacleField"]
 

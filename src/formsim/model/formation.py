@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import real_array, real_scalar, square_matrix
-from .errors import FormsimError
+from ..checks import real_array, real_scalar, square_matrix
+from ..errors import FormsimError
 
 __all__ = ["Formation"]
 

@@ -54,8 +54,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from .integrate.events import EventRecord
-from .integrate.rk import RK4, DormandPrince
+from ..integrate.events import EventRecord
+from ..integrate.rk import RK4, DormandPrince
 
 __all__ = [
     "CompiledParams",
@@ -172,7 +172,7 @@ def params_from_scenario(scenario) -> CompiledParams:
         actuator saturation, or a kernel other than ``log-inverse-square`` and
         ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
     """
-    from .potentials import LogInverse, LogInverseSquare, get_kernel
+    from ..model.potentials import LogInverse, LogInverseSquare, get_kernel
 
     p = scenario.protocol
     if p.name != "paper":
@@ -1342,7 +1342,7 @@ def _message(scenario, ii, ff, max_steps: int) -> str:
 
 def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
     """A :class:`formsim.integrate.Solution` from the core's outputs (``ys``: (>= n_out, m))."""
-    from .integrate import Solution
+    from ..integrate import Solution
 
     status = int(ii[I_STATUS])
     message = _message(scenario, ii, ff, max_steps)

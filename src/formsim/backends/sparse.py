@@ -53,11 +53,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from ._validate import real_array, real_scalar
-from .errors import FormsimError
-from .obstacles import Obstacle, ObstacleField
-from .potentials import KERNELS, Kernel
-from .results import EventInfo
+from ..checks import real_array, real_scalar
+from ..errors import FormsimError
+from ..model.obstacles import Obstacle, ObstacleField
+from ..model.potentials import KERNELS, Kernel
+from ..results import EventInfo
 
 __all__ = [
     "SparseSwarm",

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from .errors import FormsimError
+from ..errors import FormsimError
 
 EXIT_OK, EXIT_EVENT, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
@@ -63,14 +63,14 @@ def _progress(total: float, label: str):
 
 
 def _load(scenario: str, sets: tuple[str, ...]):
-    from .scenario import load_scenario
+    from ..scenario import load_scenario
 
     return load_scenario(scenario, _parse_sets(sets))
 
 
 def _run_one(sc, out: Path, plots: bool, animate: bool, quiet: bool = False):
-    from .output import write_run
-    from .simulate import simulate
+    from ..outputs.files import write_run
+    from ..simulate import simulate
 
     with _progress(sc.time.t_final, f"simulating {sc.name}") as update:
         result = simulate(sc, progress=update)
@@ -138,7 +138,7 @@ def run(scenario, out, sets, no_plots, animate):
 @cli.command(name="list")
 def list_():
     """List the built-in scenarios."""
-    from .scenario import builtin_names, load_scenario
+    from ..scenario import builtin_names, load_scenario
 
     for name in builtin_names():
         sc = load_scenario(name)
@@ -152,7 +152,7 @@ def list_():
 @click.argument("name")
 def show(name):
     """Print a built-in scenario's TOML, to start your own from."""
-    from .scenario import builtin_text
+    from ..scenario import builtin_text
 
     click.echo(builtin_text(name), nl=False)
 
@@ -175,7 +175,7 @@ def validate(file, sets):
 )
 def reproduce(out):
     """Run the paper's Examples A and B and write REPORT.md with figures."""
-    from .report import write_report
+    from ..outputs.report import write_report
 
     path = write_report(Path(out), progress=_progress)
     click.echo(f"report written to {path}")
@@ -216,8 +216,8 @@ def reproduce(out):
 @click.option("--no-plots", is_flag=True)
 def compare(scenario, protocols, out, sets, params, params_file, no_plots):
     """Run SCENARIO under several protocols and tabulate them on equal terms."""
-    from .compare import compare as run_compare
-    from .compare import parse_protocols, table_lines, write_comparison
+    from ..studies.compare import compare as run_compare
+    from ..studies.compare import parse_protocols, table_lines, write_comparison
 
     names = parse_protocols(protocols)
     sc = _load(scenario, sets)
@@ -232,7 +232,7 @@ def compare(scenario, protocols, out, sets, params, params_file, no_plots):
 
 
 def _parse_params(items, path) -> dict:
-    from .scenario import PROTOCOL_OPTIONS
+    from ..protocols.build import PROTOCOL_OPTIONS
 
     out: dict = {}
     if path:
@@ -279,7 +279,7 @@ def bench(quick, json_path, cases):
     """Measure speed against baselines in one run and report ratios."""
     import json
 
-    from .benchmarks.suite import CASES, run_all
+    from ..benchmarks.suite import CASES, run_all
 
     names = [c.strip() for c in cases.split(",") if c.strip()]
     for c in names:
@@ -296,8 +296,8 @@ def bench(quick, json_path, cases):
 
 
 def _register_commands() -> None:
-    from .sweep_cli import sweep
-    from .tune_cli import tune
+    from .sweep import sweep
+    from .tune import tune
 
     cli.add_command(sweep)
     cli.add_command(tune)

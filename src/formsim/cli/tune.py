@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from .errors import FormsimError
+from ..errors import FormsimError
 
 PARAM_HELP = (
     "A scenario key to search: KEY=log:LO:HI, KEY=LO:HI, KEY=int:LO:HI or "
@@ -155,9 +155,9 @@ def tune(
       formsim tune swarm-24 --param protocol.a=log:0.1:30 --storage \\
           postgresql://user:pass@db/optuna --study swarm --workers 4
     """
-    from .cli import _parse_sets
-    from .tune import TuneError, at_bounds, top_table
-    from .tune import tune as run_tune
+    from . import _parse_sets
+    from ..studies.tune import TuneError, at_bounds, top_table
+    from ..studies.tune import tune as run_tune
 
     if not params:
         raise FormsimError(

@@ -117,7 +117,7 @@ KERNELS: dict[str, type[Kernel]] = {
 
 def get_kernel(kernel) -> Kernel:
     """A :class:`Kernel` from a name in :data:`KERNELS` or a kernel instance."""
-    from .errors import FormsimError
+    from ..errors import FormsimError
 
     if isinstance(kernel, Kernel):
         return kernel

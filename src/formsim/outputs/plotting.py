@@ -250,7 +250,7 @@ _SOLVER_KEYS = ("method", "dt", "rtol", "atol", "max_steps")
 def _is_builtin(sc) -> bool:
     """Whether ``sc`` is its built-in namesake up to solver settings (which leave the
     figure's subject unchanged): only then is "cf. paper Fig. N" a fair comparison."""
-    from .scenario import load_scenario
+    from ..scenario import load_scenario
 
     try:
         mine, ref = sc.to_dict(), load_scenario(sc.name).to_dict()

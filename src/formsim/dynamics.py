@@ -1,0 +1,124 @@
+"""The closed loop of eq. (1): state layout, events and failure diagnosis.
+
+Wang & Li 2020, eq. (1): ``dx_i/dt = v_i``, ``dv_i/dt = u_i``, with ``u`` from a
+protocol (:mod:`formsim.protocols`). The flat state is ``y = [x.ravel(), v.ravel()]``
+with ``x, v`` of shape ``(n, d)``. Dynamics return derivatives and never integrate
+themselves: :mod:`formsim.integrate` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .integrate import Event
+from .model.obstacles import ObstacleField
+from .protocols.build import build_protocol
+from .scenario import Scenario
+
+__all__ = ["ClosedLoop"]
+
+
+class ClosedLoop:
+    """The double integrators of eq. (1) under a protocol, as ``dy/dt = f(t, y)``.
+
+    The flat state is ``y = [x.ravel(), v.ravel()]`` with ``x, v`` of shape ``(n, d)``.
+    """
+
+    def __init__(self, scenario: Scenario, protocol=None):
+        self.scenario = scenario
+        self.protocol = protocol if protocol is not None else build_protocol(scenario)
+        self.n, self.d = scenario.n, scenario.dim
+        self._m = self.n * self.d
+        self.field = ObstacleField(scenario.obstacles, scenario.dim)
+
+    def pack(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ravel(x), np.ravel(v)])
+
+    def unpack(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shape = y.shape[:-1] + (self.n, self.d)
+        return y[..., : self._m].reshape(shape), y[..., self._m :].reshape(shape)
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        x, v = self.unpack(y)
+        out = np.concatenate([v.ravel(), self.protocol.control(x, v, t).ravel()])
+        if not np.isfinite(out).all() and np.isfinite(y).all():
+            # A finite state with a non-finite input: kept so that a failed run can
+            # name the agents at fault (see diagnose).
+            self.last_nonfinite = (t, y.copy())
+        return out
+
+    last_nonfinite: tuple[float, np.ndarray] | None = None
+
+    def _max_speed(self, t, y) -> float:
+        v = self.unpack(y)[1]
+        return float(np.sqrt((v * v).sum(-1)).max())
+
+    # -- events ---------------------------------------------------------------
+    def events(self) -> list[Event]:
+        evs = []
+        f = self.field
+        if len(f):
+
+            def g_obstacle(t, y):
+                return float(f.clearance(self.unpack(y)[0]).min())
+
+            def describe_obstacle(t, y):
+                i, k = self.obstacle_contact(y)
+                return (
+                    f"collision at t={t:.6f} s: agent {i} reached the surface of "
+                    f"obstacles[{k}] (distance to centre = radius {f.radius[k]:g} m)"
+                )
+
+            evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed))
+        dmin = self.scenario.collision_distance
+        if dmin > 0 and self.n > 1:
+            iu = np.triu_indices(self.n, 1)
+
+            def g_agents(t, y):
+                x = self.unpack(y)[0]
+                return float(np.linalg.norm(x[iu[0]] - x[iu[1]], axis=-1).min() - dmin)
+
+            def describe_agents(t, y):
+                i, j = self.agent_contact(y)
+                return (
+                    f"collision at t={t:.6f} s: agents {i} and {j} came within "
+                    f"collision_distance {dmin:g} m"
+                )
+
+            def relative_speed(t, y):
+                return 2.0 * self._max_speed(t, y)
+
+            evs.append(Event("agents", g_agents, describe_agents, relative_speed))
+        return evs
+
+    def obstacle_contact(self, y) -> tuple[int, int]:
+        c = self.field.clearance(self.unpack(y)[0])
+        i, k = np.unravel_index(np.argmin(c), c.shape)
+        return int(i), int(k)
+
+    def agent_contact(self, y) -> tuple[int, int]:
+        x = self.unpack(y)[0]
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        d[np.diag_indices_from(d)] = np.inf
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        return int(min(i, j)), int(max(i, j))
+
+    def diagnose(self, t: float, y) -> tuple[tuple[int, ...], str]:
+        """Agents whose input is non-finite (or the closest pair), and a sentence.
+
+        Uses the last state at which the right-hand side was non-finite, if any, else
+        ``(t, y)``.
+        """
+        if self.last_nonfinite is not None:
+            t, y = self.last_nonfinite
+        x, v = self.unpack(y)
+        with np.errstate(all="ignore"):
+            u = self.protocol.control(x, v, t)
+        bad = tuple(int(i) for i in np.flatnonzero(~np.isfinite(u).all(axis=1)))
+        if bad:
+            return bad, f"non-finite input for agent(s) {list(bad)} at t={t:.6g} s"
+        if self.n > 1:
+            i, j = self.agent_contact(y)
+            dist = float(np.linalg.norm(x[i] - x[j]))
+            return (i, j), f"closest agents {i} and {j} are {dist:.3g} m apart"
+        return (), "no agent has a non-finite input at the last finite state"

@@ -1,0 +1,149 @@
+"""Protocol assembly: a scenario's ``[protocol]`` table to a :class:`Protocol`.
+
+Also holds each protocol's name and options table, which the scenario schema reads.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..model.obstacles import ObstacleField
+from ..model.potentials import get_kernel
+from .base import Protocol, SumProtocol
+from .filters import CBFFilter, Saturated
+from .linear_consensus import LinearConsensusTerm
+from .olfati_saber import OlfatiSaberTerm
+from .paper import (
+    FormationTerm,
+    ObstacleAvoidanceTerm,
+    PaperProtocol,
+    ReferenceVelocityTerm,
+    VelocityConsensusTerm,
+)
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
+
+__all__ = ["PROTOCOL_NAMES", "PROTOCOL_OPTIONS", "build_protocol", "build_paper_protocol"]
+
+PROTOCOL_NAMES = ("paper", "linear-consensus", "olfati-saber")
+# Parameters of the rival protocols: (default, must be positive). ``None``: derived.
+PROTOCOL_OPTIONS = {
+    "linear-consensus": {"k_p": (1.0, True), "k_v": (2.0, True)},
+    "olfati-saber": {
+        "d": (None, True),
+        "ratio": (1.2, True),
+        "beta_ratio": (0.6, True),
+        "eps": (0.1, True),
+        "a": (5.0, True),
+        "b": (5.0, True),
+        "h_alpha": (0.2, True),
+        "h_beta": (0.9, True),
+        "c1_alpha": (3.0, True),
+        "c1_beta": (20.0, True),
+        "c1_gamma": (5.0, True),
+        "c2_alpha": (None, True),
+        "c2_beta": (None, True),
+        "c2_gamma": (None, True),
+    },
+    "cbf": {"margin": (0.1, False), "d_min": (None, False), "k0": (4.0, True), "k1": (4.0, True)},
+}
+
+
+def build_protocol(scenario: Scenario) -> Protocol:
+    """The scenario's control law: ``[protocol] name``, then saturation or the CBF filter.
+
+    ``"paper"`` is Wang & Li 2020, eq. (16) (with the reference term if given);
+    ``"linear-consensus"`` adds the paper's obstacle (and reference) terms;
+    ``"olfati-saber"`` is Algorithm 3 with its own β- and γ-terms. Every protocol
+    carries the paper's ``V`` (eq. 17) so that all are measured the same way.
+    """
+    paper = build_paper_protocol(scenario)
+    p = scenario.protocol
+    if p.base == "paper":
+        nominal = paper
+    elif p.base == "linear-consensus":
+        term = LinearConsensusTerm(
+            scenario.graph.adjacency,
+            _aligned_offsets(scenario),
+            p.option("linear-consensus", "k_p"),
+            p.option("linear-consensus", "k_v"),
+        )
+        extra = (paper.reference,) if paper.reference is not None else ()
+        nominal = SumProtocol("linear-consensus", (term, paper.obstacle, *extra), paper)
+    else:
+        nominal = SumProtocol("olfati-saber", (_olfati_saber(scenario, paper),), paper)
+    act = scenario.actuator
+    if p.cbf:
+        d_min = p.option("cbf", "d_min")
+        d_min = scenario.collision_distance if d_min is None else d_min
+        return CBFFilter(
+            nominal,
+            paper.obstacle.field,
+            margin=p.option("cbf", "margin"),
+            d_min=d_min,
+            k0=p.option("cbf", "k0"),
+            k1=p.option("cbf", "k1"),
+            u_max=act.u_max,
+            mode=act.saturation,
+        )
+    if act.u_max is not None:
+        return Saturated(nominal, act.u_max, act.saturation)
+    return nominal
+
+
+def _aligned_offsets(scenario: Scenario) -> np.ndarray:
+    """Formation offsets ``p`` for displacement-based laws, rotated to the initial state.
+
+    ``h`` fixes a shape only up to rotation and reflection; a displacement law needs
+    one realisation. The fairest is the one closest to where the agents start: the
+    orthogonal Procrustes fit of the formation's points to the initial positions.
+    """
+    from scipy.linalg import orthogonal_procrustes
+
+    p = scenario.formation.points - scenario.formation.points.mean(axis=0)
+    x0 = scenario.positions - scenario.positions.mean(axis=0)
+    rot, _ = orthogonal_procrustes(p, x0)
+    return p @ rot
+
+
+def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
+    p = scenario.protocol
+    opts = {k: p.option("olfati-saber", k) for k in PROTOCOL_OPTIONS["olfati-saber"] if k != "d"}
+    d = p.option("olfati-saber", "d")
+    if d is None:  # the lattice spacing: the formation's nearest-neighbour distance
+        h = scenario.formation.distances
+        d = float(h[h > 0].min()) if scenario.n > 1 else 1.0
+    c0 = scenario.positions.mean(axis=0)
+    ref = paper.reference
+    v0 = scenario.velocities.mean(axis=0)
+
+    def leader(t):
+        # γ-agent: starts at the initial centroid and moves with v_ref(t) (or the mean
+        # initial velocity when the scenario has no reference).
+        t = np.asarray(t, dtype=float)
+        if ref is None:
+            return c0 + t[..., None] * v0, np.broadcast_to(v0, t.shape + v0.shape)
+        return c0 + ref.reference_displacement(t), ref.reference_velocity(t)
+
+    return OlfatiSaberTerm(d, paper.obstacle.field, leader, **opts)
+
+
+def build_paper_protocol(scenario: Scenario) -> PaperProtocol:
+    """Wang & Li 2020 eq. (16) for the scenario (plus its reference term)."""
+    p = scenario.protocol
+    a = scenario.graph.adjacency
+    weights = np.ones_like(a) if scenario.pairs == "all" else a
+    formation = FormationTerm(p.a, get_kernel(p.kernel), scenario.formation.distances, weights)
+    velocity = VelocityConsensusTerm(p.beta, a)
+    field = ObstacleField(scenario.obstacles, scenario.dim)
+    obstacle = ObstacleAvoidanceTerm(p.gamma, field)
+    reference = None
+    if scenario.reference is not None:
+        mask = np.zeros(scenario.n, dtype=bool)
+        mask[list(scenario.reference.agents)] = True
+        ref = scenario.reference
+        reference = ReferenceVelocityTerm(ref.gain, ref.velocity, mask, ref.times)
+    return PaperProtocol(formation, velocity, obstacle, reference)

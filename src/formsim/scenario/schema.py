@@ -1,0 +1,161 @@
+"""The scenario schema: allowed keys, dotted overrides and the field readers.
+
+Unknown keys are errors that name the nearest valid key (difflib).
+"""
+
+from __future__ import annotations
+
+import difflib
+from typing import Any
+
+from ..checks import real_scalar
+from ..errors import ScenarioError
+from ..protocols.build import PROTOCOL_OPTIONS
+
+__all__ = ["SCHEMA", "GENERATOR_KEYS", "set_dotted", "check_keys", "unknown_key"]
+
+# The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
+SCHEMA: dict[str, Any] = {
+    "name": None,
+    "description": None,
+    "time": {
+        "t_final": None,
+        "dt": None,
+        "method": None,
+        "rtol": None,
+        "atol": None,
+        "max_steps": None,
+    },
+    "agents": {"positions": None, "velocities": None, "count": None, "dim": None, "seed": None},
+    "graph": {"adjacency": None, "edges": None, "kind": None, "weight": None},
+    "formation": {
+        "distances": None,
+        "template": None,
+        "shape": None,
+        "side": None,
+        "columns": None,
+        "angle": None,
+        "pairs": None,
+    },
+    "protocol": {
+        "name": None,
+        "a": None,
+        "beta": None,
+        "gamma": None,
+        "kernel": None,
+        **{proto: dict.fromkeys(opts) for proto, opts in PROTOCOL_OPTIONS.items()},
+    },
+    "actuator": {"u_max": None, "saturation": None},
+    "obstacles": [{"center": None, "radius": None, "detection_radius": None}],
+    "reference": {"velocity": None, "times": None, "gain": None, "agents": None},
+    "events": {"collision_distance": None},
+    "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
+}
+GENERATOR_KEYS = {"box": None, "around": None, "noise": None, "center": None}
+
+
+def unknown_key(key: str, valid, where: str) -> ScenarioError:
+    near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+    hint = f"did you mean '{near[0]}'?" if near else f"valid keys: {', '.join(sorted(valid))}"
+    return ScenarioError(f"{where}{key}" if where else key, f"unknown key; {hint}")
+
+
+def check_keys(data: dict, schema: dict, where: str = "") -> None:
+    for key, value in data.items():
+        if key not in schema:
+            raise unknown_key(key, schema, where)
+        sub = schema[key]
+        path = f"{where}{key}"
+        if isinstance(sub, dict):
+            if not isinstance(value, dict):
+                raise ScenarioError(path, f"must be a table ([{path}]), got {type(value).__name__}")
+            check_keys(value, sub, path + ".")
+        elif isinstance(sub, list):
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise ScenarioError(path, f"must be an array of tables ([[{path}]])")
+            for i, item in enumerate(value):
+                check_keys(item, sub[0], f"{path}[{i}].")
+
+
+def set_dotted(data: dict, key: str, value) -> None:
+    """Set ``data[a][b][i]...`` from ``"a.b[i]..."`` (or ``a.b.i``), checking the schema."""
+    parts: list[str | int] = []
+    for piece in key.replace("]", "").replace("[", ".").split("."):
+        if piece == "":
+            raise ScenarioError(key, "malformed key; write it as section.key, e.g. time.rtol")
+        parts.append(int(piece) if piece.isdigit() else piece)
+    node: Any = data
+    schema: Any = SCHEMA
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        where = ".".join(str(p) for p in parts[:i])
+        if isinstance(part, int):
+            if not isinstance(node, list) or not isinstance(schema, list):
+                raise ScenarioError(key, f"'{where}' is not an array of tables")
+            if part >= len(node):
+                raise ScenarioError(
+                    key, f"index {part} is out of range: '{where}' has {len(node)} entries"
+                )
+            schema = schema[0]
+            if last:
+                node[part] = value
+            else:
+                node = node[part]
+            continue
+        if not isinstance(schema, dict) or part not in schema:
+            raise unknown_key(
+                part, schema if isinstance(schema, dict) else {}, (where + ".") if where else ""
+            )
+        schema = schema[part]
+        if last:
+            node[part] = value
+        else:
+            if part not in node:
+                node[part] = [] if isinstance(schema, list) else {}
+            node = node[part]
+
+
+def _require(d: dict, key: str, where: str):
+    if key not in d:
+        raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
+    return d[key]
+
+
+def _number(
+    d: dict, key: str, where: str, default=None, *, positive=False, nonnegative=False
+) -> float:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}", "missing required key")
+        return default
+    return real_scalar(f"{where}.{key}", d[key], positive=positive, nonnegative=nonnegative)
+
+
+def _integer(d: dict, key: str, where: str, default: int | None = None, minimum: int = 0) -> int:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}", "missing required key")
+        return default
+    val = d[key]
+    if isinstance(val, bool) or not isinstance(val, int):
+        raise ScenarioError(f"{where}.{key}", f"expected an integer, got {val!r}")
+    if val < minimum:
+        raise ScenarioError(f"{where}.{key}", f"({val}) must be >= {minimum}")
+    return val
+
+
+def _string(d: dict, key: str, where: str, default: str | None = None, choices=None) -> str:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}" if where else key, "missing required key")
+        return default
+    val = d[key]
+    if not isinstance(val, str):
+        raise ScenarioError(f"{where}.{key}" if where else key, f"expected a string, got {val!r}")
+    if choices is not None and val not in choices:
+        near = difflib.get_close_matches(val, list(choices), n=1, cutoff=0.5)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        raise ScenarioError(
+            f"{where}.{key}", f"unknown value {val!r}; {hint}choose one of {', '.join(choices)}"
+        )
+    return val
