@@ -32,14 +32,23 @@ def main() -> None:
         base = None
         for w in (int(x) for x in args.workers.split(",")):
             t0 = time.perf_counter()
-            res = tune("paper-a", PARAMS, trials=args.trials, samples=args.samples,
-                       workers=w, out=Path(tmp) / f"w{w}", plots=False)
+            res = tune(
+                "paper-a",
+                PARAMS,
+                trials=args.trials,
+                samples=args.samples,
+                workers=w,
+                out=Path(tmp) / f"w{w}",
+                plots=False,
+            )
             wall = time.perf_counter() - t0
             done = sum(r.state == "COMPLETE" for r in res.records)
             rate = done / wall
             base = base or rate
-            print(f"workers {w}: {done} trials in {wall:.1f} s = {rate:.1f} trials/s "
-                  f"({rate / base:.2f}x)")
+            print(
+                f"workers {w}: {done} trials in {wall:.1f} s = {rate:.1f} trials/s "
+                f"({rate / base:.2f}x)"
+            )
 
 
 if __name__ == "__main__":

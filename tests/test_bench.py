@@ -12,8 +12,12 @@ import sys
 
 def test_bench_quick_runs_and_answers_match(tmp_path):
     out = tmp_path / "bench.json"
-    res = subprocess.run([sys.executable, "-m", "formsim", "bench", "--quick", "--json",
-                          str(out)], capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [sys.executable, "-m", "formsim", "bench", "--quick", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
     assert set(data["cases"]) == {"paper_b", "pairs", "batch", "sparse"}
@@ -30,6 +34,10 @@ def test_bench_quick_runs_and_answers_match(tmp_path):
 
 
 def test_bench_rejects_unknown_case():
-    res = subprocess.run([sys.executable, "-m", "formsim", "bench", "--cases", "warp"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "formsim", "bench", "--cases", "warp"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and "warp" in res.stderr

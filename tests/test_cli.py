@@ -7,8 +7,8 @@ import subprocess
 import sys
 
 import pytest
-
 from formsim.output import SUMMARY_KEYS
+
 from formsim.scenario import builtin_text
 
 METRIC_KEYS = {

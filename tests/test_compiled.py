@@ -11,14 +11,14 @@ import dataclasses
 
 import numpy as np
 import pytest
+from formsim.potentials import UserKernel
 
-from formsim.backends import dense as C
 from formsim import load_scenario
+from formsim.backends import dense as C
+from formsim.dynamics import ClosedLoop
 from formsim.integrate import solve
 from formsim.integrate.driver import output_grid
-from formsim.potentials import UserKernel
 from formsim.scenario import scenario_from_dict
-from formsim.dynamics import ClosedLoop
 
 
 def _state(sc) -> np.ndarray:

@@ -104,8 +104,10 @@ def test_private_names_do_not_cross_packages():
     for name, path in modules.items():
         here = name if path.name == "__init__.py" else name.rpartition(".")[0]
         for target, names, line in _imports(name, path, modules):
-            owner = target if target in modules and modules[target].name == "__init__.py" else (
-                target.rpartition(".")[0]
+            owner = (
+                target
+                if target in modules and modules[target].name == "__init__.py"
+                else (target.rpartition(".")[0])
             )
             private_module = target.rpartition(".")[2].startswith("_")
             private_names = [n for n in names if n.startswith("_") and n != "__version__"]
@@ -116,15 +118,23 @@ def test_private_names_do_not_cross_packages():
 
 
 def test_core_imports_neither_outputs_nor_cli():
-    core = ("formsim.model", "formsim.protocols", "formsim.integrate", "formsim.backends",
-            "formsim.scenario", "formsim.dynamics", "formsim.simulate", "formsim.metrics")
+    core = (
+        "formsim.model",
+        "formsim.protocols",
+        "formsim.integrate",
+        "formsim.backends",
+        "formsim.scenario",
+        "formsim.dynamics",
+        "formsim.simulate",
+        "formsim.metrics",
+    )
     g = _graph()
     for name in g:
         if name.startswith(core):
             for target in g.successors(name):
-                assert not target.startswith(("formsim.outputs", "formsim.cli", "formsim.studies")), (
-                    f"{name} imports {target}"
-                )
+                assert not target.startswith(
+                    ("formsim.outputs", "formsim.cli", "formsim.studies")
+                ), f"{name} imports {target}"
 
 
 @pytest.mark.parametrize("old", sorted(MOVED))

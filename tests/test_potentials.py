@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from formsim.errors import FormsimError
 from formsim.obstacles import Obstacle, ObstacleField
 from formsim.potentials import (
     KERNELS,
@@ -17,6 +15,8 @@ from formsim.potentials import (
     obstacle_potential_ds,
     velocity_adjust,
 )
+
+from formsim.errors import FormsimError
 from formsim.protocols import (
     FormationTerm,
     ObstacleAvoidanceTerm,

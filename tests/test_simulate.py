@@ -13,9 +13,9 @@ from scipy.integrate import solve_ivp
 
 import formsim as fs
 from formsim import FormsimError
-from formsim.scenario import builtin_text, load_scenario, scenario_from_dict
 from formsim.dynamics import ClosedLoop
 from formsim.protocols.build import build_protocol
+from formsim.scenario import builtin_text, load_scenario, scenario_from_dict
 
 METRIC_KEYS = {
     "formation_error",

@@ -6,15 +6,15 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from formsim.obstacles import ObstacleField
+from formsim.protocols.terms import ObstacleAvoidanceTerm
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from formsim import FormsimError, Obstacle, simulate
-from formsim.obstacles import ObstacleField
-from formsim.protocols.terms import ObstacleAvoidanceTerm
-from formsim.scenario import scenario_from_dict
-from formsim.dynamics import ClosedLoop
 from formsim.backends.sparse import SparseSwarm, Stepper, rhs, rk4_step, simulate_sparse
+from formsim.dynamics import ClosedLoop
+from formsim.scenario import scenario_from_dict
 
 KERNELS = ("log-inverse-square", "log-inverse")
 GAINS = {"a": 2.5, "beta": 15.0, "gamma": 4.0}

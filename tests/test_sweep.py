@@ -13,8 +13,6 @@ from itertools import product
 
 import numpy as np
 import pytest
-
-from formsim import FormsimError, load_scenario, simulate
 from formsim.sweep import (
     default_block_size,
     initial_state,
@@ -26,17 +24,25 @@ from formsim.sweep import (
     summarize,
 )
 
+from formsim import FormsimError, load_scenario, simulate
+
 # Tiny runs (~3 ms each): paper-a over 1 s with loose tolerances; loose metric
 # tolerances so that some runs count as converged.
-SETS = {"time.t_final": 1.0, "time.rtol": 1e-3, "time.atol": 1e-3,
-        "metrics.formation_tolerance": 12.0, "metrics.velocity_tolerance": 8.0}
+SETS = {
+    "time.t_final": 1.0,
+    "time.rtol": 1e-3,
+    "time.atol": 1e-3,
+    "metrics.formation_tolerance": 12.0,
+    "metrics.velocity_tolerance": 8.0,
+}
 CLI_SETS = [arg for k, v in SETS.items() for arg in ("--set", f"{k}={v}")]
 GRID = {"protocol.a": "1:2.5:2", "protocol.beta": [5, 15]}
 
 
 def formsim(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "formsim", *args], capture_output=True,
-                          text=True, timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "formsim", *args], capture_output=True, text=True, timeout=120, **kw
+    )
 
 
 def frame(table):
@@ -45,6 +51,7 @@ def frame(table):
 
 
 # -- parsing -----------------------------------------------------------------
+
 
 def test_grid_forms():
     assert parse_grid_option("protocol.a=0.5:5:10").values == tuple(np.linspace(0.5, 5, 10))
@@ -60,11 +67,22 @@ def test_grid_forms():
         parse_grid({"protocol.a": ["x"]})
 
 
-@pytest.mark.parametrize("spec", [
-    "protocol.aa=1,2", "protocol.a=", "protocol.a=1,x", "protocol.a=1:2:0",
-    "protocol.a=log:0:1:3", "protocol.a=log:-1:1:3", "protocol.a=1:2", "protocol.a",
-    "protocol.a=1:2:1.5", "protocol.a=-1,2", "nosuch.key=1",
-])
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "protocol.aa=1,2",
+        "protocol.a=",
+        "protocol.a=1,x",
+        "protocol.a=1:2:0",
+        "protocol.a=log:0:1:3",
+        "protocol.a=log:-1:1:3",
+        "protocol.a=1:2",
+        "protocol.a",
+        "protocol.a=1:2:1.5",
+        "protocol.a=-1,2",
+        "nosuch.key=1",
+    ],
+)
 def test_bad_grid_spec_exits_2_naming_it(spec):
     res = formsim("sweep", "paper-a", "--grid", spec, "--workers", "0")
     assert res.returncode == 2, res.stderr
@@ -73,9 +91,13 @@ def test_bad_grid_spec_exits_2_naming_it(spec):
 
 
 def test_bad_options_exit_2(tmp_path):
-    for args in (["--init", "gauss:1"], ["--samples", "0"], ["--seed", "3"],
-                 ["--samples", "2", "--init", "box:2:1"],
-                 ["--workers", "1", "--scheduler", "tcp://127.0.0.1:1"]):
+    for args in (
+        ["--init", "gauss:1"],
+        ["--samples", "0"],
+        ["--seed", "3"],
+        ["--samples", "2", "--init", "box:2:1"],
+        ["--workers", "1", "--scheduler", "tcp://127.0.0.1:1"],
+    ):
         res = formsim("sweep", "paper-a", *args, "--out", str(tmp_path / "x"))
         assert res.returncode == 2, (args, res.stderr)
         assert res.stderr.startswith("error: ") and "Traceback" not in res.stderr
@@ -101,18 +123,18 @@ def test_initial_states_follow_the_documented_distribution():
 
 
 def test_default_block_size():
-    assert default_block_size(1e-6, 10**7, 2) == 500_000      # 0.5 s of work
-    assert default_block_size(1e-3, 10**6, 2) == 1000          # at least 1000 runs
-    assert default_block_size(1.0, 10**6, 2) == 60             # at most ~60 s
-    assert default_block_size(1e-3, 100, 2) == 13              # 4 blocks per worker
+    assert default_block_size(1e-6, 10**7, 2) == 500_000  # 0.5 s of work
+    assert default_block_size(1e-3, 10**6, 2) == 1000  # at least 1000 runs
+    assert default_block_size(1.0, 10**6, 2) == 60  # at most ~60 s
+    assert default_block_size(1e-3, 100, 2) == 13  # 4 blocks per worker
 
 
 # -- results -----------------------------------------------------------------
 
+
 def test_sweep_equals_serial_loop():
     grid = {"protocol.a": "1:2.5:2", "protocol.gamma": [1, 4]}
-    table = run_sweep("paper-b", grid, samples=3, seed=7, sets=SETS, workers=1,
-                      block_size=5)
+    table = run_sweep("paper-b", grid, samples=3, seed=7, sets=SETS, workers=1, block_size=5)
     assert table.num_rows == 12
     rows = table.to_pylist()
     k = 0
@@ -126,9 +148,16 @@ def test_sweep_equals_serial_loop():
             assert (row["point"], row["sample"], row["seed"]) == (p, s, 7)
             assert (row["protocol.a"], row["protocol.gamma"]) == (a, gamma)
             assert row["status"] == r.status and row["message"] == r.message
-            for key in ("t_final", "formation_error", "velocity_disagreement",
-                        "convergence_time", "min_agent_distance", "control_effort",
-                        "max_control", "lyapunov_max_increase"):
+            for key in (
+                "t_final",
+                "formation_error",
+                "velocity_disagreement",
+                "convergence_time",
+                "min_agent_distance",
+                "control_effort",
+                "max_control",
+                "lyapunov_max_increase",
+            ):
                 assert row[key] == m[key], key
             assert row["min_obstacle_clearance"] == min(m["min_obstacle_clearance"])
             for c in ("C1", "C2", "C3", "C4", "C5"):
@@ -153,15 +182,20 @@ def test_same_seed_bit_identical_any_block_size_and_workers(tmp_path):
 
 def test_outputs_summary_and_manifest(tmp_path):
     out = tmp_path / "s"
-    table = run_sweep("paper-a", GRID, samples=5, seed=1, sets=SETS, workers=0,
-                      block_size=6, out=out)
+    table = run_sweep(
+        "paper-a", GRID, samples=5, seed=1, sets=SETS, workers=0, block_size=6, out=out
+    )
     man = json.loads((out / "manifest.json").read_text())
     assert man["samples"] == 5 and man["seed"] == 1 and man["init"] == "perturb:0.5:0.1"
     assert man["block_size"] == 6 and man["n_blocks"] == 4 and man["n_runs"] == 20
     assert [g["key"] for g in man["grid"]] == ["protocol.a", "protocol.beta"]
     assert "t_final = 1.0" in man["scenario_toml"] and man["formsim_version"]
-    for name in ("summary.md", "summary.csv", "heatmap_success_rate.png",
-                 "heatmap_convergence_median.png"):
+    for name in (
+        "summary.md",
+        "summary.csv",
+        "heatmap_success_rate.png",
+        "heatmap_convergence_median.png",
+    ):
         assert (out / name).stat().st_size > 0
     summ = summarize(table, ["protocol.a", "protocol.beta"])
     conv = np.array(table["convergence_time"].to_pylist(), dtype=float)
@@ -178,8 +212,10 @@ def test_outputs_summary_and_manifest(tmp_path):
     # A plain parameter sweep (no --samples) runs the scenario's own state once per point.
     plain = run_sweep("paper-a", {"protocol.beta": [5, 15]}, sets=SETS, workers=0)
     ref = simulate(load_scenario("paper-a", {**SETS, "protocol.beta": 15}))
-    assert plain.num_rows == 2 and plain["formation_error"][1].as_py() == \
-        ref.metrics["formation_error"]
+    assert (
+        plain.num_rows == 2
+        and plain["formation_error"][1].as_py() == ref.metrics["formation_error"]
+    )
 
 
 def test_resume_refuses_a_different_definition(tmp_path):
@@ -187,26 +223,74 @@ def test_resume_refuses_a_different_definition(tmp_path):
     run_sweep("paper-a", GRID, samples=2, seed=1, sets=SETS, workers=0, block_size=4, out=out)
     with pytest.raises(FormsimError, match="already holds a sweep"):
         run_sweep("paper-a", GRID, samples=2, seed=1, sets=SETS, workers=0, out=out)
-    res = formsim("sweep", "paper-a", "--grid", "protocol.a=1:2.5:2", "--grid",
-                  "protocol.beta=5,15", "--samples", "2", "--seed", "2", *CLI_SETS,
-                  "--workers", "0", "--out", str(out), "--resume")
+    res = formsim(
+        "sweep",
+        "paper-a",
+        "--grid",
+        "protocol.a=1:2.5:2",
+        "--grid",
+        "protocol.beta=5,15",
+        "--samples",
+        "2",
+        "--seed",
+        "2",
+        *CLI_SETS,
+        "--workers",
+        "0",
+        "--out",
+        str(out),
+        "--resume",
+    )
     assert res.returncode == 2 and "different sweep" in res.stderr and "seed" in res.stderr
     with pytest.raises(FormsimError, match="block_size"):
-        run_sweep("paper-a", GRID, samples=2, seed=1, sets=SETS, workers=0, block_size=5,
-                  out=out, resume=True)
+        run_sweep(
+            "paper-a",
+            GRID,
+            samples=2,
+            seed=1,
+            sets=SETS,
+            workers=0,
+            block_size=5,
+            out=out,
+            resume=True,
+        )
     # Same definition: nothing is recomputed.
     before = {p.name: p.stat().st_mtime_ns for p in (out / "parts").iterdir()}
-    _, stats = run_sweep("paper-a", GRID, samples=2, seed=1, sets=SETS, workers=0, out=out,
-                         resume=True, return_stats=True)
+    _, stats = run_sweep(
+        "paper-a",
+        GRID,
+        samples=2,
+        seed=1,
+        sets=SETS,
+        workers=0,
+        out=out,
+        resume=True,
+        return_stats=True,
+    )
     assert stats.blocks_computed == 0 and stats.blocks_resumed == 2
     assert before == {p.name: p.stat().st_mtime_ns for p in (out / "parts").iterdir()}
 
 
 # -- failures ----------------------------------------------------------------
 
-KILL_ARGS = ["sweep", "paper-a", "--grid", "protocol.a=1:2.5:4", "--grid",
-             "protocol.beta=5,15", "--samples", "75", "--seed", "5", *CLI_SETS,
-             "--block-size", "10", "--workers", "2", "--no-plots"]   # 600 runs, 60 blocks
+KILL_ARGS = [
+    "sweep",
+    "paper-a",
+    "--grid",
+    "protocol.a=1:2.5:4",
+    "--grid",
+    "protocol.beta=5,15",
+    "--samples",
+    "75",
+    "--seed",
+    "5",
+    *CLI_SETS,
+    "--block-size",
+    "10",
+    "--workers",
+    "2",
+    "--no-plots",
+]  # 600 runs, 60 blocks
 
 
 def _wait_for_parts(parts, n, proc=None, timeout=90.0):
@@ -222,28 +306,42 @@ def _wait_for_parts(parts, n, proc=None, timeout=90.0):
 
 def test_sigkill_then_resume_is_complete_and_exact(tmp_path):
     out = tmp_path / "k"
-    proc = subprocess.Popen([sys.executable, "-m", "formsim", *KILL_ARGS, "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formsim", *KILL_ARGS, "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         _wait_for_parts(out / "parts", 3, proc)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    kept = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
-            for p in (out / "parts").glob("block-*.parquet")}
+    kept = {
+        p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
+        for p in (out / "parts").glob("block-*.parquet")
+    }
     assert 3 <= len(kept) < 60, len(kept)
     res = formsim(*KILL_ARGS, "--out", str(out), "--resume", "-q")
     assert res.returncode == 0, res.stderr
-    after = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
-             for p in (out / "parts").glob("block-*.parquet")}
+    after = {
+        p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
+        for p in (out / "parts").glob("block-*.parquet")
+    }
     assert len(after) == 60 and all(after[k] == v for k, v in kept.items())
     assert not list((out / "parts").glob(".*.tmp"))
     table = load_results(out)
     keys = list(zip(table["point"].to_pylist(), table["sample"].to_pylist(), strict=True))
     assert len(keys) == len(set(keys)) == 600
-    ref = run_sweep("paper-a", {"protocol.a": "1:2.5:4", "protocol.beta": "5,15"},
-                    samples=75, seed=5, sets=SETS, workers=0, block_size=10)
+    ref = run_sweep(
+        "paper-a",
+        {"protocol.a": "1:2.5:4", "protocol.beta": "5,15"},
+        samples=75,
+        seed=5,
+        sets=SETS,
+        workers=0,
+        block_size=10,
+    )
     assert table.equals(ref)
     assert (out / "summary.md").exists() and (out / "summary.csv").exists()
 
@@ -253,16 +351,21 @@ def test_killed_worker_block_is_retried(tmp_path):
 
     out = tmp_path / "w"
     grid = {"protocol.a": "1:2.5:4", "protocol.beta": [5, 15]}
-    kw = {"samples": 50, "seed": 9, "sets": SETS, "block_size": 10}   # 400 runs, 40 blocks
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    kw = {"samples": 50, "seed": 9, "sets": SETS, "block_size": 10}  # 400 runs, 40 blocks
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         pids = client.run(os.getpid)
         box = {}
 
         def target():
             try:
-                box["table"] = run_sweep("paper-a", grid, scheduler=cluster.scheduler_address,
-                                         out=out, **kw)
+                box["table"] = run_sweep(
+                    "paper-a", grid, scheduler=cluster.scheduler_address, out=out, **kw
+                )
             except BaseException as exc:  # noqa: BLE001 - reported below
                 box["error"] = exc
 

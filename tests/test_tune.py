@@ -11,9 +11,6 @@ import time
 
 import numpy as np
 import pytest
-
-from formsim import FormsimError, load_scenario, simulate
-from formsim.scenario import builtin_text
 from formsim.sweep import initial_state, load_results, run_sweep
 from formsim.tune import (
     best_record,
@@ -27,6 +24,9 @@ from formsim.tune import (
     trial_records,
     tune,
 )
+
+from formsim import FormsimError, load_scenario, simulate
+from formsim.scenario import builtin_text
 
 A = "protocol.a=log:0.1:30"
 BETA = "protocol.beta=log:0.1:100"

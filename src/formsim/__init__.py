@@ -11,9 +11,9 @@ from .model.graph import Graph
 from .model.obstacles import Obstacle
 from .model.potentials import LogInverse, LogInverseSquare, UserKernel
 from .protocols import PaperProtocol
+from .protocols.build import build_protocol
 from .results import BatchResult, Result
 from .scenario import Scenario, builtin_names, load_scenario
-from .protocols.build import build_protocol
 from .simulate import simulate, simulate_batch
 
 __version__ = "0.1.0"

@@ -232,10 +232,35 @@ def params_from_scenario(scenario) -> CompiledParams:
         gain, vref = 0.0, np.zeros((1, d))
     dmin = float(scenario.collision_distance)
     return CompiledParams(
-        n, d, a, code, h, _f64(weights), adj, float(p.beta), centers, radius, big_r, gamma,
-        gain, vref, times, mask, dmin,
-        bool(uniform), c2a, awT, hT, ptr, adj_idx, adj_val, _f64(r2), _f64(big_r2), obs_c,
-        m > 0, bool(dmin > 0 and n > 1),
+        n,
+        d,
+        a,
+        code,
+        h,
+        _f64(weights),
+        adj,
+        float(p.beta),
+        centers,
+        radius,
+        big_r,
+        gamma,
+        gain,
+        vref,
+        times,
+        mask,
+        dmin,
+        bool(uniform),
+        c2a,
+        awT,
+        hT,
+        ptr,
+        adj_idx,
+        adj_val,
+        _f64(r2),
+        _f64(big_r2),
+        obs_c,
+        m > 0,
+        bool(dmin > 0 and n > 1),
     )
 
 
@@ -458,8 +483,14 @@ def _prologue(t, y, X, Vr, p):
 def _workspace(p):
     """Right-hand side scratch: ``X``, ``F``, ``Fv``, ``Fo``, ``Vr`` and ``S``."""
     n, d = p.n, p.d
-    return (np.empty((d, n)), np.empty((d, n)), np.empty((n, d)), np.empty((n, d)),
-            np.empty((1, d)), np.empty((1, n)))
+    return (
+        np.empty((d, n)),
+        np.empty((d, n)),
+        np.empty((n, d)),
+        np.empty((n, d)),
+        np.empty((1, d)),
+        np.empty((1, n)),
+    )
 
 
 @njit(**_HOT)
@@ -538,6 +569,7 @@ def rhs(y, p: CompiledParams, out=None, t: float = 0.0, nchunks: int | None = No
 # ----------------------------------------------------------------------------------
 # integrator pieces
 # ----------------------------------------------------------------------------------
+
 
 @njit(**_HOT)
 def _pairwise_leaf(a, lo, n):
@@ -744,8 +776,7 @@ def _dense(tq, kind, t0, h, y0, y1, f0, f1, Q, out):
         p3 = math.pow(th, 3.0)
         p4 = math.pow(th, 4.0)
         for j in range(m):
-            out[j] = y0[j] + h * (((Q[0, j] * th + Q[1, j] * p2) + Q[2, j] * p3)
-                                  + Q[3, j] * p4)
+            out[j] = y0[j] + h * (((Q[0, j] * th + Q[1, j] * p2) + Q[2, j] * p3) + Q[3, j] * p4)
     elif kind == 0:
         s = (tq - t0) / h
         om = 1.0 - s
@@ -961,11 +992,13 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
         if found:
             br[0], br[1], br[2], br[3] = ta, ga, tb, gb
         else:
-            found = _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p,
-                          br, st, sd)
+            found = _scan(
+                code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd
+            )
         if found:
-            root = _refine(code, br[0], br[1], br[2], br[3], t1, y1, kind, t0, h, y0, f0, f1,
-                           Q, tmp, p, ycand)
+            root = _refine(
+                code, br[0], br[1], br[2], br[3], t1, y1, kind, t0, h, y0, f0, f1, Q, tmp, p, ycand
+            )
             return True, root, gb
         ta, ga, ra = tb, gb, rb
     return False, 0.0, ga
@@ -1015,8 +1048,9 @@ def _contact(code, y, n, d, C, R):
 
 
 @njit(**_HOT)
-def _chord_event(code_obs, code_agt, t0, y0, ts, Ys, nst, ynew, t_new, dy, Q, tmp, ycand, p,
-                 evy, order, tt):
+def _chord_event(
+    code_obs, code_agt, t0, y0, ts, Ys, nst, ynew, t_new, dy, Q, tmp, ycand, p, evy, order, tt
+):
     """The driver's ``_event_on_chord`` after a failed fixed step.
 
     The step's finite states (stages ``Ys[1:nst]`` at times ``ts[1:nst]``, then
@@ -1052,8 +1086,9 @@ def _chord_event(code_obs, code_agt, t0, y0, ts, Ys, nst, ynew, t_new, dy, Q, tm
             for j in range(m):
                 dy[j] = y1[j] - y0[j]
             ga = _g(code, y0, p.n, p.d, p.centers, p.radius, p.collision_distance)
-            th = _refine(code, t0, ga, t1, g1, t1, y1, _CHORD, t0, t1 - t0, y0, dy, dy, Q,
-                         tmp, p, ycand)
+            th = _refine(
+                code, t0, ga, t1, g1, t1, y1, _CHORD, t0, t1 - t0, y0, dy, dy, Q, tmp, p, ycand
+            )
             if best == 0 or th < best_t:
                 best, best_t = code, th
                 _copy(evy, ycand)
@@ -1063,8 +1098,26 @@ def _chord_event(code_obs, code_agt, t0, y0, ts, Ys, nst, ynew, t_new, dy, Q, tm
 
 
 @njit(inline="always", **_JIT)
-def _solve_core(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p,
-                nch, out, ke, ylast, evy, nf, info_i, info_f):
+def _solve_core(
+    method,
+    t_eval,
+    y0,
+    rtol,
+    atol,
+    dt,
+    dt_given,
+    max_step,
+    max_steps,
+    p,
+    nch,
+    out,
+    ke,
+    ylast,
+    evy,
+    nf,
+    info_i,
+    info_f,
+):
     """:func:`formsim.integrate.solve` of ``ClosedLoop`` with its events, compiled.
 
     Fills ``out`` (samples, every ``ke``-th), ``ylast`` (last finite sample), ``evy``
@@ -1076,20 +1129,82 @@ def _solve_core(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_step
     m = y0.size
     n, d = p.n, p.d
     nst = 6 if method == 1 else 4
-    ws = (np.empty((d, n)), np.empty((d, n)), np.empty((n, d)), np.empty((n, d)),
-          np.empty((1, d)), np.empty((1, n)))
+    ws = (
+        np.empty((d, n)),
+        np.empty((d, n)),
+        np.empty((n, d)),
+        np.empty((n, d)),
+        np.empty((1, d)),
+        np.empty((1, n)),
+    )
     mats = (np.zeros((nst + 1, m)), np.zeros((nst, m)), np.zeros((4, m)), np.empty((96, 6)))
-    vecs = (np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
-            np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(nst), np.empty(4),
-            np.empty(64))
+    vecs = (
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(nst),
+        np.empty(4),
+        np.empty(64),
+    )
     ints = (np.empty(96, dtype=np.int64), np.empty((3, 64), dtype=np.int64))
-    _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch, out, ke,
-         ylast, evy, nf, info_i, info_f, ws, mats, vecs, ints)
+    _run(
+        method,
+        t_eval,
+        y0,
+        rtol,
+        atol,
+        dt,
+        dt_given,
+        max_step,
+        max_steps,
+        p,
+        nch,
+        out,
+        ke,
+        ylast,
+        evy,
+        nf,
+        info_i,
+        info_f,
+        ws,
+        mats,
+        vecs,
+        ints,
+    )
 
 
 @njit(**_HOT)
-def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch, out, ke,
-         ylast, evy, nf, info_i, info_f, ws, mats, vecs, ints):
+def _run(
+    method,
+    t_eval,
+    y0,
+    rtol,
+    atol,
+    dt,
+    dt_given,
+    max_step,
+    max_steps,
+    p,
+    nch,
+    out,
+    ke,
+    ylast,
+    evy,
+    nf,
+    info_i,
+    info_f,
+    ws,
+    mats,
+    vecs,
+    ints,
+):
     """The integration loop of :func:`_solve_core`, on preallocated buffers (no allocation,
     so it runs without reference counting)."""
     T = t_eval.size
@@ -1135,8 +1250,9 @@ def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, n
         if dt_given:
             h_next = min(dt, max_step)
         else:
-            h_next = _initial_step(t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp,
-                                   stk, stf)
+            h_next = _initial_step(
+                t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp, stk, stf
+            )
             nfev += 1
     while t < t_end:
         if nsteps >= max_steps:
@@ -1198,8 +1314,25 @@ def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, n
                 if code_obs or code_agt:
                     for s in range(1, nst):
                         ts[s] = t + Cn[s] * hh
-                    rec, rec_t = _chord_event(code_obs, code_agt, t, y, ts, Ys, nst, ynew,
-                                              t_new, fnew, Q, tmp, ycand, p, evy, sd, stf)
+                    rec, rec_t = _chord_event(
+                        code_obs,
+                        code_agt,
+                        t,
+                        y,
+                        ts,
+                        Ys,
+                        nst,
+                        ynew,
+                        t_new,
+                        fnew,
+                        Q,
+                        tmp,
+                        ycand,
+                        p,
+                        evy,
+                        sd,
+                        stf,
+                    )
                     if rec:
                         status = rec
                         chord = 1
@@ -1221,8 +1354,9 @@ def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, n
             if code == 0:
                 continue
             g_prev = g_obs if code == 1 else g_agt
-            hit, th, g_end = _locate(code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym,
-                                     p, ycand, br, st, sd)
+            hit, th, g_end = _locate(
+                code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym, p, ycand, br, st, sd
+            )
             if code == 1:  # g(t, y) at the step end: the next step's g_prev
                 g_obs = g_end
             else:
@@ -1265,25 +1399,97 @@ def _run(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, n
 
 
 @njit(**_JIT)
-def _solve_one(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch,
-               out, ke, ylast, evy, nf, info_i, info_f):
+def _solve_one(
+    method,
+    t_eval,
+    y0,
+    rtol,
+    atol,
+    dt,
+    dt_given,
+    max_step,
+    max_steps,
+    p,
+    nch,
+    out,
+    ke,
+    ylast,
+    evy,
+    nf,
+    info_i,
+    info_f,
+):
     """One run; ``nch`` None: serial right-hand side, an int: threaded over agents."""
-    _solve_core(method, t_eval, y0, rtol, atol, dt, dt_given, max_step, max_steps, p, nch,
-                out, ke, ylast, evy, nf, info_i, info_f)
+    _solve_core(
+        method,
+        t_eval,
+        y0,
+        rtol,
+        atol,
+        dt,
+        dt_given,
+        max_step,
+        max_steps,
+        p,
+        nch,
+        out,
+        ke,
+        ylast,
+        evy,
+        nf,
+        info_i,
+        info_f,
+    )
 
 
 @njit(parallel=True, **_JIT)
-def _solve_batch(method, t_eval, Y0, rtol, atol, dt, dt_given, max_step, max_steps, p,
-                 out, ke, ylast, evy, nf, info_i, info_f):
+def _solve_batch(
+    method,
+    t_eval,
+    Y0,
+    rtol,
+    atol,
+    dt,
+    dt_given,
+    max_step,
+    max_steps,
+    p,
+    out,
+    ke,
+    ylast,
+    evy,
+    nf,
+    info_i,
+    info_f,
+):
     """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`."""
     for b in prange(Y0.shape[0]):
-        _solve_one(method, t_eval, Y0[b], rtol, atol, dt, dt_given, max_step, max_steps, p,
-                   None, out[b], ke, ylast[b], evy[b], nf[b], info_i[b], info_f[b])
+        _solve_one(
+            method,
+            t_eval,
+            Y0[b],
+            rtol,
+            atol,
+            dt,
+            dt_given,
+            max_step,
+            max_steps,
+            p,
+            None,
+            out[b],
+            ke,
+            ylast[b],
+            evy[b],
+            nf[b],
+            info_i[b],
+            info_f[b],
+        )
 
 
 # ----------------------------------------------------------------------------------
 # Python entry points
 # ----------------------------------------------------------------------------------
+
 
 def _method_code(method: str) -> int:
     if method.startswith("scipy:"):
@@ -1407,8 +1613,26 @@ def solve_compiled(
     out = np.empty((t_eval.size, m))
     ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
     ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
-    _solve_one(code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step),
-               int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff)
+    _solve_one(
+        code,
+        t_eval,
+        y0,
+        float(rtol),
+        float(atol),
+        dtv,
+        dt_given,
+        float(max_step),
+        int(max_steps),
+        p,
+        nch,
+        out,
+        1,
+        ylast,
+        evy,
+        nf,
+        ii,
+        ff,
+    )
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
     return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps))
@@ -1468,8 +1692,15 @@ class BatchSolution:
         gives (needs ``keep_every=1``)."""
         if self.keep_every != 1 or self.trajectories is None:
             raise ValueError("solution() needs the full trajectories (keep_every=1)")
-        return _solution(self.scenario, self.t, self.trajectories[b], self.info_i[b],
-                         self.info_f[b], self.event_y[b], self.max_steps)
+        return _solution(
+            self.scenario,
+            self.t,
+            self.trajectories[b],
+            self.info_i[b],
+            self.info_f[b],
+            self.event_y[b],
+            self.max_steps,
+        )
 
     def last_nonfinite(self, b: int):
         """``ClosedLoop.last_nonfinite`` of run ``b`` (``(t, y)`` or None)."""
@@ -1514,8 +1745,25 @@ def solve_batch_compiled(
         out = np.zeros((B, 1, m))
     ylast, evy, nf = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m + 2))
     ii, ff = np.zeros((B, _NI), dtype=np.int64), np.zeros((B, _NF))
-    _solve_batch(code, t_eval, Y0, float(rtol), float(atol), dtv, dt_given, float(max_step),
-                 int(max_steps), p, out, ke, ylast, evy, nf, ii, ff)
+    _solve_batch(
+        code,
+        t_eval,
+        Y0,
+        float(rtol),
+        float(atol),
+        dtv,
+        dt_given,
+        float(max_step),
+        int(max_steps),
+        p,
+        out,
+        ke,
+        ylast,
+        evy,
+        nf,
+        ii,
+        ff,
+    )
     status = ii[:, I_STATUS].copy()
     n_out = ii[:, I_NOUT].copy()
     is_event = (status == EVENT_OBSTACLE) | (status == EVENT_AGENTS)
@@ -1530,8 +1778,24 @@ def solve_batch_compiled(
         names.append(name)
         messages.append(msg)
     return BatchSolution(
-        y_final, t_final, status, tuple(names), tuple(messages), ff[:, F_EVT].copy(), evy,
-        ii[:, [I_EVA, I_EVB]].copy(), n_out, ii[:, I_NFEV].copy(), ii[:, I_NSTEPS].copy(),
-        ii[:, I_NREJ].copy(), t_eval, keep_every, out if keep_every > 0 else None, ii, ff, nf,
-        scenario, int(max_steps),
+        y_final,
+        t_final,
+        status,
+        tuple(names),
+        tuple(messages),
+        ff[:, F_EVT].copy(),
+        evy,
+        ii[:, [I_EVA, I_EVB]].copy(),
+        n_out,
+        ii[:, I_NFEV].copy(),
+        ii[:, I_NSTEPS].copy(),
+        ii[:, I_NREJ].copy(),
+        t_eval,
+        keep_every,
+        out if keep_every > 0 else None,
+        ii,
+        ff,
+        nf,
+        scenario,
+        int(max_steps),
     )

@@ -16,42 +16,89 @@ import click
 
 from ..errors import FormsimError
 
-GRID_HELP = ("Sweep a scenario key: KEY=START:STOP:COUNT (linear, inclusive), "
-             "KEY=log:START:STOP:COUNT, or KEY=V1,V2,... (repeatable; the grid is the "
-             "product).")
-INIT_HELP = ("Initial-state distribution with --samples: perturb:SX[:SV] (scenario state "
-             "plus Gaussian noise, m and m/s; default perturb:0.5:0.1), box:LO:HI[:VLO:VHI] "
-             "(uniform positions), around:W[:SV] (formation plus uniform noise), or "
-             "scenario.")
+GRID_HELP = (
+    "Sweep a scenario key: KEY=START:STOP:COUNT (linear, inclusive), "
+    "KEY=log:START:STOP:COUNT, or KEY=V1,V2,... (repeatable; the grid is the "
+    "product)."
+)
+INIT_HELP = (
+    "Initial-state distribution with --samples: perturb:SX[:SV] (scenario state "
+    "plus Gaussian noise, m and m/s; default perturb:0.5:0.1), box:LO:HI[:VLO:VHI] "
+    "(uniform positions), around:W[:SV] (formation plus uniform noise), or "
+    "scenario."
+)
 
 
 @click.command(name="sweep")
 @click.argument("scenario")
 @click.option("--grid", "grids", multiple=True, metavar="KEY=VALUES", help=GRID_HELP)
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help="Override a scenario key at every point, e.g. --set time.t_final=5.")
-@click.option("--samples", type=int, default=None, metavar="N",
-              help="Random initial states per grid point (default: one run per point "
-                   "from the scenario's own state).")
-@click.option("--seed", type=int, default=None, metavar="S",
-              help="Master seed for --samples (default 0).")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a scenario key at every point, e.g. --set time.t_final=5.",
+)
+@click.option(
+    "--samples",
+    type=int,
+    default=None,
+    metavar="N",
+    help="Random initial states per grid point (default: one run per point "
+    "from the scenario's own state).",
+)
+@click.option(
+    "--seed", type=int, default=None, metavar="S", help="Master seed for --samples (default 0)."
+)
 @click.option("--init", "init", default=None, metavar="SPEC", help=INIT_HELP)
-@click.option("--workers", type=int, default=None, metavar="K",
-              help="Local worker processes (default: the CPU count; 0 runs in this "
-                   "process without Dask).")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Use a running Dask cluster, e.g. tcp://host:8786, instead of local "
-                   "workers.")
-@click.option("--block-size", type=int, default=None, metavar="N",
-              help="Runs per task (default: at least 1000 runs or ~0.5 s of work).")
-@click.option("--out", "out", type=click.Path(file_okay=False), default="formsim-sweep",
-              show_default=True, help="Output directory.")
-@click.option("--resume", is_flag=True,
-              help="Finish the sweep in --out: run only the blocks not yet written.")
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    metavar="K",
+    help="Local worker processes (default: the CPU count; 0 runs in this process without Dask).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Use a running Dask cluster, e.g. tcp://host:8786, instead of local workers.",
+)
+@click.option(
+    "--block-size",
+    type=int,
+    default=None,
+    metavar="N",
+    help="Runs per task (default: at least 1000 runs or ~0.5 s of work).",
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default="formsim-sweep",
+    show_default=True,
+    help="Output directory.",
+)
+@click.option(
+    "--resume", is_flag=True, help="Finish the sweep in --out: run only the blocks not yet written."
+)
 @click.option("--no-plots", is_flag=True, help="Skip the heatmaps.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary lines.")
-def sweep(scenario, grids, sets, samples, seed, init, workers, scheduler, block_size, out,
-          resume, no_plots, quiet):
+def sweep(
+    scenario,
+    grids,
+    sets,
+    samples,
+    seed,
+    init,
+    workers,
+    scheduler,
+    block_size,
+    out,
+    resume,
+    no_plots,
+    quiet,
+):
     """Run SCENARIO over a parameter grid, with Monte Carlo initial states.
 
     \b
@@ -60,41 +107,58 @@ def sweep(scenario, grids, sets, samples, seed, init, workers, scheduler, block_
       formsim sweep paper-b --grid protocol.gamma=log:0.1:10:5 --samples 100 --seed 1
       formsim sweep paper-b --samples 1000 --scheduler tcp://head:8786 --out mc
     """
-    from . import _parse_sets
     from ..studies.sweep import SweepError, parse_grid_option, run_sweep
+    from . import _parse_sets
 
     if samples is None:
         if seed is not None:
-            raise FormsimError("--seed", "seeds random initial states, so it needs "
-                               "--samples N")
+            raise FormsimError("--seed", "seeds random initial states, so it needs --samples N")
     axes = [parse_grid_option(g) for g in grids]
-    kwargs = {"samples": samples, "seed": seed, "init": init, "sets": _parse_sets(sets),
-              "workers": workers, "scheduler": scheduler, "out": out, "resume": resume,
-              "block_size": block_size, "progress": not quiet, "plots": not no_plots,
-              "return_stats": True}
+    kwargs = {
+        "samples": samples,
+        "seed": seed,
+        "init": init,
+        "sets": _parse_sets(sets),
+        "workers": workers,
+        "scheduler": scheduler,
+        "out": out,
+        "resume": resume,
+        "block_size": block_size,
+        "progress": not quiet,
+        "plots": not no_plots,
+        "return_stats": True,
+    }
     try:
         table, stats = run_sweep(scenario, axes, **kwargs)
     except SweepError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(3)
     except KeyboardInterrupt:
-        click.echo(f"interrupted: the finished blocks are saved in {out}/; rerun with "
-                   "--resume to finish", err=True)
+        click.echo(
+            f"interrupted: the finished blocks are saved in {out}/; rerun with --resume to finish",
+            err=True,
+        )
         sys.exit(130)
     if quiet:
         return
     success = table["success"].to_numpy(zero_copy_only=False)
     status = table["status"].to_pylist()
     n = table.num_rows
-    click.echo(f"sweep {scenario}: {n} runs in {stats.n_blocks} blocks of "
-               f"{stats.block_size} ({stats.blocks_computed} computed, "
-               f"{stats.blocks_resumed} already done)")
-    click.echo(f"  success {int(success.sum())}/{n} ({100 * success.mean():.1f} %); "
-               f"collisions {status.count('collision')}, diverged {status.count('diverged')}")
+    click.echo(
+        f"sweep {scenario}: {n} runs in {stats.n_blocks} blocks of "
+        f"{stats.block_size} ({stats.blocks_computed} computed, "
+        f"{stats.blocks_resumed} already done)"
+    )
+    click.echo(
+        f"  success {int(success.sum())}/{n} ({100 * success.mean():.1f} %); "
+        f"collisions {status.count('collision')}, diverged {status.count('diverged')}"
+    )
     if stats.blocks_computed:
         rate = ""
         if stats.blocks_resumed == 0:
             rate = f", {n / max(stats.wall_s, 1e-9):.0f} runs/s"
-        click.echo(f"  {stats.wall_s:.2f} s on {stats.workers or 1} worker(s) "
-                   f"(+{stats.setup_s:.2f} s to start){rate}")
+        click.echo(
+            f"  {stats.wall_s:.2f} s on {stats.workers or 1} worker(s) "
+            f"(+{stats.setup_s:.2f} s to start){rate}"
+        )
     click.echo(f"  results in {Path(out)}/ (parts/, manifest.json, summary.md, summary.csv)")

@@ -155,9 +155,9 @@ def tune(
       formsim tune swarm-24 --param protocol.a=log:0.1:30 --storage \\
           postgresql://user:pass@db/optuna --study swarm --workers 4
     """
-    from . import _parse_sets
     from ..studies.tune import TuneError, at_bounds, top_table
     from ..studies.tune import tune as run_tune
+    from . import _parse_sets
 
     if not params:
         raise FormsimError(

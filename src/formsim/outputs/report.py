@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from ..metrics import formation_error_series
-from .files import write_run
 from ..scenario import load_scenario
 from ..simulate import simulate
+from .files import write_run
 
 __all__ = ["write_report"]
 

@@ -1,14 +1,13 @@
 """Control protocols: sums of terms mapping states ``(..., n, d)`` to inputs."""
 
-from .base import Protocol, Term
+from .base import Protocol, SumProtocol, Term
 from .filters import CBFFilter, Saturated, saturate
 from .linear_consensus import LinearConsensusTerm, consensus_gain_margin
 from .olfati_saber import OlfatiSaberTerm
-from .base import SumProtocol
-from .paper import PaperProtocol
 from .paper import (
     FormationTerm,
     ObstacleAvoidanceTerm,
+    PaperProtocol,
     ReferenceVelocityTerm,
     VelocityConsensusTerm,
 )

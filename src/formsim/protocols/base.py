@@ -67,7 +67,7 @@ class SumProtocol(Protocol):
         A :class:`PaperProtocol` whose ``lyapunov`` gives ``V``.
     """
 
-    def __init__(self, name: str, terms, energy: "Protocol"):
+    def __init__(self, name: str, terms, energy: Protocol):
         self.name, self.terms, self._energy = name, tuple(terms), energy
 
     def lyapunov(self, x, v):

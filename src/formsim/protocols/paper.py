@@ -5,7 +5,6 @@ formation tracking). Every term broadcasts over leading axes: ``x`` and ``v`` ha
 shape ``(..., n, d)``.
 """
 
-
 from __future__ import annotations
 
 import numpy as np

@@ -43,6 +43,7 @@ __all__ = [
 
 METHOD_NAMES = ("rk4", "dopri5")
 
+
 @dataclass(frozen=True)
 class TimeConfig:
     """``[time]``: horizon, output interval and integrator.

@@ -37,27 +37,66 @@ import numpy as np
 
 from ..errors import FormsimError, ScenarioError
 
-__all__ = ["GridAxis", "InitSpec", "SweepPlan", "SweepStats", "SweepError", "parse_grid",
-           "parse_grid_option", "parse_init", "plan_sweep", "initial_state", "run_sweep",
-           "load_results", "read_manifest", "summarize", "write_summary", "scenario_data",
-           "default_block_size", "DEFAULT_INIT"]
+__all__ = [
+    "GridAxis",
+    "InitSpec",
+    "SweepPlan",
+    "SweepStats",
+    "SweepError",
+    "parse_grid",
+    "parse_grid_option",
+    "parse_init",
+    "plan_sweep",
+    "initial_state",
+    "run_sweep",
+    "load_results",
+    "read_manifest",
+    "summarize",
+    "write_summary",
+    "scenario_data",
+    "default_block_size",
+    "DEFAULT_INIT",
+]
 
 FORMAT = 1
 DEFAULT_INIT = "perturb:0.5:0.1"
-MIN_BLOCK_RUNS = 1000        # DESIGN.md: ship about 1,000 scenarios per task ...
-TARGET_BLOCK_S = 0.5         # ... or at least ~0.5 s of work, so 1 ms of task cost is < 0.2 %
-MAX_BLOCK_S = 60.0           # but a kill should lose at most about a minute per worker
-BLOCKS_PER_WORKER = 4        # and every worker should get several blocks
-MAX_DRAWS = 1000             # redraws of an initial state that starts inside an obstacle
+MIN_BLOCK_RUNS = 1000  # DESIGN.md: ship about 1,000 scenarios per task ...
+TARGET_BLOCK_S = 0.5  # ... or at least ~0.5 s of work, so 1 ms of task cost is < 0.2 %
+MAX_BLOCK_S = 60.0  # but a kill should lose at most about a minute per worker
+BLOCKS_PER_WORKER = 4  # and every worker should get several blocks
+MAX_DRAWS = 1000  # redraws of an initial state that starts inside an obstacle
 RETRIES = 3
 
-RESERVED = ("point", "sample", "seed", "status", "success", "t_final", "formation_error",
-            "velocity_disagreement", "convergence_time", "min_agent_distance",
-            "min_obstacle_clearance", "control_effort", "max_control",
-            "lyapunov_max_increase", "C1", "C2", "C3", "C4", "C5", "message",
-            "x_final", "v_final")
-FLOAT_METRICS = ("formation_error", "velocity_disagreement", "convergence_time",
-                 "min_agent_distance")
+RESERVED = (
+    "point",
+    "sample",
+    "seed",
+    "status",
+    "success",
+    "t_final",
+    "formation_error",
+    "velocity_disagreement",
+    "convergence_time",
+    "min_agent_distance",
+    "min_obstacle_clearance",
+    "control_effort",
+    "max_control",
+    "lyapunov_max_increase",
+    "C1",
+    "C2",
+    "C3",
+    "C4",
+    "C5",
+    "message",
+    "x_final",
+    "v_final",
+)
+FLOAT_METRICS = (
+    "formation_error",
+    "velocity_disagreement",
+    "convergence_time",
+    "min_agent_distance",
+)
 FLOAT_METRICS_2 = ("control_effort", "max_control", "lyapunov_max_increase")
 CLAIMS = ("C1", "C2", "C3", "C4", "C5")
 
@@ -70,6 +109,7 @@ class SweepError(RuntimeError):
 
 
 # -- grid axes ---------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class GridAxis:
@@ -94,15 +134,18 @@ _INT = re.compile(r"[+-]?\d+\Z")
 def _token(tok: str, label: str) -> int | float:
     tok = tok.strip()
     if not tok:
-        raise FormsimError(label, "has an empty value; write numbers separated by commas, "
-                           "e.g. 1,5,15")
+        raise FormsimError(
+            label, "has an empty value; write numbers separated by commas, e.g. 1,5,15"
+        )
     if _INT.match(tok):
         return int(tok)
     try:
         val = float(tok)
     except ValueError:
-        raise FormsimError(label, f"{tok!r} is not a number; grid values must be numbers "
-                           "(use --set for other values)") from None
+        raise FormsimError(
+            label,
+            f"{tok!r} is not a number; grid values must be numbers (use --set for other values)",
+        ) from None
     if not math.isfinite(val):
         raise FormsimError(label, f"{tok!r} is not finite; grid values must be finite")
     return val
@@ -121,8 +164,11 @@ def _count(tok: str, label: str) -> int:
 def _values_from_text(text: str, label: str) -> tuple:
     text = text.strip()
     if not text:
-        raise FormsimError(label, "is empty; give values such as 1,5,15, a range "
-                           "START:STOP:COUNT or log:START:STOP:COUNT")
+        raise FormsimError(
+            label,
+            "is empty; give values such as 1,5,15, a range "
+            "START:STOP:COUNT or log:START:STOP:COUNT",
+        )
     if ":" not in text:
         return tuple(_token(t, label) for t in text.split(","))
     parts = text.split(":")
@@ -130,8 +176,10 @@ def _values_from_text(text: str, label: str) -> tuple:
     if log:
         parts = parts[1:]
     if len(parts) != 3:
-        raise FormsimError(label, "malformed range; write START:STOP:COUNT (inclusive, "
-                           "linear) or log:START:STOP:COUNT")
+        raise FormsimError(
+            label,
+            "malformed range; write START:STOP:COUNT (inclusive, linear) or log:START:STOP:COUNT",
+        )
     lo, hi = _token(parts[0], label), _token(parts[1], label)
     n = _count(parts[2], label)
     if n == 1 and lo != hi:
@@ -177,8 +225,9 @@ def _axis(key: str, values, label: str) -> GridAxis:
         try:
             seq = list(values)
         except TypeError:
-            raise FormsimError(label, "must be a list of numbers or a range string such as "
-                               "'0.5:5:10'") from None
+            raise FormsimError(
+                label, "must be a list of numbers or a range string such as '0.5:5:10'"
+            ) from None
         vals = _values_from_sequence(seq, label)
     if len(set(vals)) != len(vals):
         dup = next(v for v in vals if vals.count(v) > 1)
@@ -210,19 +259,19 @@ def parse_grid(grid) -> list[GridAxis]:
     seen = set()
     for a in axes:
         if a.key in seen:
-            raise FormsimError(a.label, f"the key {a.key!r} appears in two grid axes; "
-                               "merge them")
+            raise FormsimError(a.label, f"the key {a.key!r} appears in two grid axes; merge them")
         seen.add(a.key)
     return axes
 
 
 # -- initial states ----------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class InitSpec:
     """How each sample's initial state is drawn (see :func:`parse_init`)."""
 
-    kind: str                      # "scenario", "perturb", "box" or "around"
+    kind: str  # "scenario", "perturb", "box" or "around"
     params: tuple[float, ...] = ()
 
     def text(self) -> str:
@@ -254,11 +303,15 @@ def parse_init(text: str | InitSpec | None) -> InitSpec:
     kind, raw = parts[0].lower(), parts[1:]
     arity = {"scenario": (0,), "perturb": (1, 2), "box": (2, 4), "around": (1, 2)}
     if kind not in arity:
-        raise FormsimError(label, "unknown distribution; use scenario, perturb:SX[:SV], "
-                           "box:LO:HI[:VLO:VHI] or around:W[:SV]")
+        raise FormsimError(
+            label,
+            "unknown distribution; use scenario, perturb:SX[:SV], "
+            "box:LO:HI[:VLO:VHI] or around:W[:SV]",
+        )
     if len(raw) not in arity[kind]:
-        raise FormsimError(label, f"{kind} takes {' or '.join(map(str, arity[kind]))} "
-                           "numbers separated by ':'")
+        raise FormsimError(
+            label, f"{kind} takes {' or '.join(map(str, arity[kind]))} numbers separated by ':'"
+        )
     vals = [float(_token(r, label)) for r in raw]
     if kind in ("perturb", "around") and any(v < 0 for v in vals):
         raise FormsimError(label, "spreads must be non-negative")
@@ -289,13 +342,13 @@ def _draw(scenario, init: InitSpec, rng) -> tuple[np.ndarray, np.ndarray]:
     if init.kind == "around":
         pts = scenario.formation.points
         base = pts - pts.mean(axis=0) + x.mean(axis=0)
-        return (base + rng.uniform(-p[0], p[0], size=shape),
-                v + p[1] * rng.standard_normal(shape))
+        return (base + rng.uniform(-p[0], p[0], size=shape), v + p[1] * rng.standard_normal(shape))
     raise AssertionError(init.kind)  # pragma: no cover
 
 
-def initial_state(scenario, init, seed: int, point: int, sample: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def initial_state(
+    scenario, init, seed: int, point: int, sample: int
+) -> tuple[np.ndarray, np.ndarray]:
     """The initial ``(x0, v0)``, each ``(n, d)``, of sample ``sample`` at grid point ``point``.
 
     Draws from ``default_rng(SeedSequence(seed, spawn_key=(point, sample)))``: positions
@@ -316,12 +369,16 @@ def initial_state(scenario, init, seed: int, point: int, sample: int
         except ScenarioError:
             continue
         return x0, v0
-    raise FormsimError(f"--init {init.text()}", f"no valid start (outside every obstacle) "
-                       f"in {MAX_DRAWS} draws at grid point {point}, sample {sample}; "
-                       "narrow the distribution")
+    raise FormsimError(
+        f"--init {init.text()}",
+        f"no valid start (outside every obstacle) "
+        f"in {MAX_DRAWS} draws at grid point {point}, sample {sample}; "
+        "narrow the distribution",
+    )
 
 
 # -- the plan ----------------------------------------------------------------
+
 
 def _jsonable(obj):
     if isinstance(obj, np.generic):
@@ -357,8 +414,7 @@ def scenario_data(scenario, sets: Mapping | None = None) -> tuple[dict, str]:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError("", f"not valid TOML ({exc}); check the syntax",
-                                source) from None
+            raise ScenarioError("", f"not valid TOML ({exc}); check the syntax", source) from None
     base = copy.deepcopy(data)
     try:
         for k, v in (sets or {}).items():
@@ -416,14 +472,26 @@ class SweepPlan:
         """What a resumed sweep must match (JSON data)."""
         from .. import __version__
 
-        return {"format": FORMAT, "formsim_version": __version__,
-                "scenario_sha256": self.scenario_sha256(),
-                "grid": [{"key": a.key, "values": list(a.values)} for a in self.axes],
-                "samples": self.samples, "seed": self.seed, "init": self.init.text()}
+        return {
+            "format": FORMAT,
+            "formsim_version": __version__,
+            "scenario_sha256": self.scenario_sha256(),
+            "grid": [{"key": a.key, "values": list(a.values)} for a in self.axes],
+            "samples": self.samples,
+            "seed": self.seed,
+            "init": self.init.text(),
+        }
 
 
-def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | None = None,
-               init=None, sets: Mapping | None = None) -> SweepPlan:
+def plan_sweep(
+    scenario,
+    grid=None,
+    *,
+    samples: int | None = None,
+    seed: int | None = None,
+    init=None,
+    sets: Mapping | None = None,
+) -> SweepPlan:
     """Validate a sweep definition and build every grid point's scenario.
 
     ``scenario`` is a built-in name, a ``.toml`` path or a :class:`Scenario`; ``sets``
@@ -432,8 +500,7 @@ def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | N
     """
     axes = parse_grid(grid)
     if samples is not None:
-        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) \
-                or samples < 1:
+        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
             raise FormsimError("--samples", f"({samples!r}) must be a whole number >= 1")
         samples = int(samples)
     elif init is not None and parse_init(init).kind != "scenario":
@@ -443,8 +510,9 @@ def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | N
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise FormsimError("--seed", f"({seed!r}) must be a whole number >= 0")
     seed = int(seed)
-    init_spec = parse_init(init if init is not None else
-                           (DEFAULT_INIT if samples is not None else "scenario"))
+    init_spec = parse_init(
+        init if init is not None else (DEFAULT_INIT if samples is not None else "scenario")
+    )
     sets = dict(sets or {})
     for a in axes:
         if a.key in sets:
@@ -466,20 +534,23 @@ def plan_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | N
             scenarios.append(_build(base, over, source))
         except FormsimError as exc:
             where = ", ".join(f"{k}={v!r}" for k, v in over.items())
-            raise FormsimError("--grid", f"grid point {p} ({where}): "
-                               f"{FormsimError(exc.field, exc.reason)}") from None
+            raise FormsimError(
+                "--grid", f"grid point {p} ({where}): {FormsimError(exc.field, exc.reason)}"
+            ) from None
     return SweepPlan(source, base, axes, samples, seed, init_spec, scenarios, points)
 
 
 # -- blocks ------------------------------------------------------------------
+
 
 def default_block_size(run_time: float, n_runs: int, workers: int) -> int:
     """Runs per block: ``max(1000, 0.5 s / run_time)``, capped at ``60 s / run_time`` and
     at ``ceil(n_runs / (4 * workers))`` so every worker gets several blocks; at least 1."""
     run_time = max(run_time, 1e-9)
     want = max(MIN_BLOCK_RUNS, math.ceil(TARGET_BLOCK_S / run_time))
-    cap = min(math.ceil(MAX_BLOCK_S / run_time),
-              math.ceil(n_runs / (BLOCKS_PER_WORKER * max(1, workers))))
+    cap = min(
+        math.ceil(MAX_BLOCK_S / run_time), math.ceil(n_runs / (BLOCKS_PER_WORKER * max(1, workers)))
+    )
     return max(1, min(want, cap))
 
 
@@ -499,10 +570,16 @@ def _segments(plan: SweepPlan, start: int, stop: int) -> list[tuple]:
 def _task(plan: SweepPlan, block: int, block_size: int) -> dict:
     start = block * block_size
     stop = min(plan.n_runs, start + block_size)
-    return {"block": block, "start": start, "stop": stop, "seed": plan.seed,
-            "init": plan.init, "keys": plan.grid_keys,
-            "dtypes": [a.dtype for a in plan.axes],
-            "segments": _segments(plan, start, stop)}
+    return {
+        "block": block,
+        "start": start,
+        "stop": stop,
+        "seed": plan.seed,
+        "init": plan.init,
+        "keys": plan.grid_keys,
+        "dtypes": [a.dtype for a in plan.axes],
+        "segments": _segments(plan, start, stop),
+    }
 
 
 def _schema(keys: Sequence[str], dtypes: Sequence[str]):
@@ -510,20 +587,26 @@ def _schema(keys: Sequence[str], dtypes: Sequence[str]):
 
     f64 = pa.float64()
     fields = [pa.field("point", pa.int64(), nullable=False)]
-    fields += [pa.field(k, pa.int64() if t == "int64" else f64, nullable=False)
-               for k, t in zip(keys, dtypes, strict=True)]
-    fields += [pa.field("sample", pa.int64(), nullable=False),
-               pa.field("seed", pa.int64(), nullable=False),
-               pa.field("status", pa.string(), nullable=False),
-               pa.field("success", pa.bool_(), nullable=False),
-               pa.field("t_final", f64, nullable=False)]
+    fields += [
+        pa.field(k, pa.int64() if t == "int64" else f64, nullable=False)
+        for k, t in zip(keys, dtypes, strict=True)
+    ]
+    fields += [
+        pa.field("sample", pa.int64(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),
+        pa.field("status", pa.string(), nullable=False),
+        pa.field("success", pa.bool_(), nullable=False),
+        pa.field("t_final", f64, nullable=False),
+    ]
     fields += [pa.field(k, f64) for k in FLOAT_METRICS]
     fields += [pa.field("min_obstacle_clearance", f64)]
     fields += [pa.field(k, f64) for k in FLOAT_METRICS_2]
     fields += [pa.field(c, pa.bool_(), nullable=False) for c in CLAIMS]
-    fields += [pa.field("message", pa.string(), nullable=False),
-               pa.field("x_final", pa.list_(f64), nullable=False),
-               pa.field("v_final", pa.list_(f64), nullable=False)]
+    fields += [
+        pa.field("message", pa.string(), nullable=False),
+        pa.field("x_final", pa.list_(f64), nullable=False),
+        pa.field("v_final", pa.list_(f64), nullable=False),
+    ]
     return pa.schema(fields)
 
 
@@ -548,8 +631,7 @@ def _segment_table(task: dict, seg: tuple, schema):
     from ..simulate import simulate_batch
 
     point, values, scenario, s0, s1 = seg
-    states = [initial_state(scenario, task["init"], task["seed"], point, s)
-              for s in range(s0, s1)]
+    states = [initial_state(scenario, task["init"], task["seed"], point, s) for s in range(s0, s1)]
     x0 = np.stack([s[0] for s in states])
     v0 = np.stack([s[1] for s in states])
     br = simulate_batch(scenario, x0, v0)
@@ -589,9 +671,12 @@ def _run_block(task: dict) -> dict:
     schema = _schema(task["keys"], task["dtypes"])
     tables = [_segment_table(task, seg, schema) for seg in task["segments"]]
     table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
-    return {"block": task["block"], "table": table,
-            "compute_s": time.perf_counter() - t0,
-            "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    return {
+        "block": task["block"],
+        "table": table,
+        "compute_s": time.perf_counter() - t0,
+        "worker": f"{socket.gethostname()}:{os.getpid()}",
+    }
 
 
 def _warm(scenario) -> int:
@@ -619,6 +704,7 @@ def _time_one_run(plan: SweepPlan) -> float:
 
 
 # -- files -------------------------------------------------------------------
+
 
 def _fsync_dir(path: Path) -> None:
     try:
@@ -685,8 +771,9 @@ def load_results(out):
         if path.exists():
             tables.append(pq.read_table(path).replace_schema_metadata(None))
     if not tables:
-        return _schema([g["key"] for g in man["grid"]],
-                       [g["dtype"] for g in man["grid"]]).empty_table()
+        return _schema(
+            [g["key"] for g in man["grid"]], [g["dtype"] for g in man["grid"]]
+        ).empty_table()
     return pa.concat_tables(tables)
 
 
@@ -722,14 +809,17 @@ def _locked(out: Path):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise FormsimError(str(out), "another sweep is writing to this directory; wait "
-                               "for it or choose another --out") from None
+            raise FormsimError(
+                str(out),
+                "another sweep is writing to this directory; wait for it or choose another --out",
+            ) from None
         yield
     finally:
         os.close(fd)
 
 
 # -- cluster -----------------------------------------------------------------
+
 
 @contextmanager
 def _client(workers: int | None, scheduler):
@@ -746,8 +836,11 @@ def _client(workers: int | None, scheduler):
         try:
             client = Client(scheduler, timeout="20s")
         except (OSError, TimeoutError) as exc:
-            raise FormsimError("--scheduler", f"cannot connect to {scheduler} ({exc}); start "
-                               "it with `dask scheduler` or check the address") from None
+            raise FormsimError(
+                "--scheduler",
+                f"cannot connect to {scheduler} ({exc}); start "
+                "it with `dask scheduler` or check the address",
+            ) from None
         try:
             yield client, time.perf_counter() - t0
         finally:
@@ -756,8 +849,13 @@ def _client(workers: int | None, scheduler):
     # The workers' statistical profiler samples the running thread every 10 ms and cost
     # up to ~25 % of block time here; a sweep has no use for it.
     with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
     try:
         client = Client(cluster)
         try:
@@ -774,6 +872,7 @@ def _worker_threads(client) -> int:
 
 # -- running -----------------------------------------------------------------
 
+
 @dataclass
 class SweepStats:
     """Timings of one :func:`run_sweep` call (seconds)."""
@@ -785,9 +884,9 @@ class SweepStats:
     blocks_resumed: int = 0
     workers: int = 0
     run_time_estimate: float | None = None
-    setup_s: float = 0.0          # cluster start (or connect) and worker warm-up
-    wall_s: float = 0.0           # first submit to last block written
-    compute_s: float = 0.0        # sum over computed blocks of in-worker block time
+    setup_s: float = 0.0  # cluster start (or connect) and worker warm-up
+    wall_s: float = 0.0  # first submit to last block written
+    compute_s: float = 0.0  # sum over computed blocks of in-worker block time
     block_compute_s: list = field(default_factory=list)
 
     @property
@@ -799,11 +898,24 @@ class SweepStats:
         return 1.0 - self.compute_s / (self.wall_s * self.workers)
 
 
-def run_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | None = None,
-              init=None, sets: Mapping | None = None, workers: int | None = None,
-              scheduler=None, out=None, resume: bool = False, block_size: int | None = None,
-              progress: bool = False, plots: bool = True, retries: int = RETRIES,
-              return_stats: bool = False):
+def run_sweep(
+    scenario,
+    grid=None,
+    *,
+    samples: int | None = None,
+    seed: int | None = None,
+    init=None,
+    sets: Mapping | None = None,
+    workers: int | None = None,
+    scheduler=None,
+    out=None,
+    resume: bool = False,
+    block_size: int | None = None,
+    progress: bool = False,
+    plots: bool = True,
+    retries: int = RETRIES,
+    return_stats: bool = False,
+):
     """Run a sweep and return its results as a :class:`pyarrow.Table`, one row per run.
 
     Parameters
@@ -840,28 +952,35 @@ def run_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | No
     """
     plan = plan_sweep(scenario, grid, samples=samples, seed=seed, init=init, sets=sets)
     if scheduler is not None and workers is not None:
-        raise FormsimError("--workers", "give either --workers (a local cluster) or "
-                           "--scheduler (an existing one), not both")
+        raise FormsimError(
+            "--workers",
+            "give either --workers (a local cluster) or --scheduler (an existing one), not both",
+        )
     if workers is None and scheduler is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+        workers = (
+            len(os.sched_getaffinity(0))
+            if hasattr(os, "sched_getaffinity")
             else (os.cpu_count() or 1)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or workers < 0):
+        )
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 0
+    ):
         raise FormsimError("--workers", f"({workers!r}) must be a whole number >= 0")
-    if block_size is not None and (isinstance(block_size, bool)
-                                   or not isinstance(block_size, int) or block_size < 1):
+    if block_size is not None and (
+        isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1
+    ):
         raise FormsimError("--block-size", f"({block_size!r}) must be a whole number >= 1")
     stats = SweepStats(n_runs=plan.n_runs)
     if out is None:
         if resume:
             raise FormsimError("--resume", "needs an output directory (--out)")
-        table = _execute(plan, None, None, workers, scheduler, block_size, progress,
-                         retries, stats)
+        table = _execute(plan, None, None, workers, scheduler, block_size, progress, retries, stats)
     else:
         out = Path(out)
         with _locked(out):
-            table = _execute(plan, out, resume, workers, scheduler, block_size, progress,
-                             retries, stats)
+            table = _execute(
+                plan, out, resume, workers, scheduler, block_size, progress, retries, stats
+            )
             write_summary(table, plan, out, read_manifest(out), plots=plots)
     return (table, stats) if return_stats else table
 
@@ -869,19 +988,24 @@ def run_sweep(scenario, grid=None, *, samples: int | None = None, seed: int | No
 def _check_resume(man: dict, new: dict, block_size: int | None, out: Path) -> None:
     old = {k: man.get(k) for k in new}
     # The manifest's grid entries also carry spec and dtype; compare keys and values.
-    old["grid"] = [{"key": g.get("key"), "values": g.get("values")}
-                   for g in man.get("grid") or []]
+    old["grid"] = [{"key": g.get("key"), "values": g.get("values")} for g in man.get("grid") or []]
     diff = [k for k in new if json.dumps(old[k]) != json.dumps(new[k])]
     if block_size is not None and block_size != man.get("block_size"):
         diff.append("block_size")
     if diff:
-        what = "; ".join(f"{k}: {json.dumps(old.get(k, man.get(k)))} there, "
-                         f"{json.dumps(new.get(k, block_size))} here" for k in diff)
+        what = "; ".join(
+            f"{k}: {json.dumps(old.get(k, man.get(k)))} there, "
+            f"{json.dumps(new.get(k, block_size))} here"
+            for k in diff
+        )
         if len(what) > 400:
             what = what[:400] + "..."
-        raise FormsimError("--resume", f"{out}/manifest.json was written for a different "
-                           f"sweep ({what}); repeat the original definition or use a new "
-                           "--out")
+        raise FormsimError(
+            "--resume",
+            f"{out}/manifest.json was written for a different "
+            f"sweep ({what}); repeat the original definition or use a new "
+            "--out",
+        )
 
 
 def _execute(plan, out, resume, workers, scheduler, block_size, progress, retries, stats):
@@ -893,14 +1017,15 @@ def _execute(plan, out, resume, workers, scheduler, block_size, progress, retrie
         parts = out / "parts"
         if (out / "manifest.json").exists():
             if not resume:
-                raise FormsimError(str(out), "already holds a sweep; pass --resume to "
-                                   "finish it, or choose another --out")
+                raise FormsimError(
+                    str(out),
+                    "already holds a sweep; pass --resume to finish it, or choose another --out",
+                )
             man = read_manifest(out)
             _check_resume(man, new_def, block_size, out)
         parts.mkdir(parents=True, exist_ok=True)
         # Temporary files of an interrupted write (see _atomic_write); never complete.
-        for pattern in (".block-*.tmp", ".manifest.json.*.tmp", ".summary.*.tmp",
-                        ".heatmap_*.tmp"):
+        for pattern in (".block-*.tmp", ".manifest.json.*.tmp", ".summary.*.tmp", ".heatmap_*.tmp"):
             for stale in (parts if pattern.startswith(".block") else out).glob(pattern):
                 stale.unlink(missing_ok=True)
     done: set[int] = set()
@@ -915,21 +1040,29 @@ def _execute(plan, out, resume, workers, scheduler, block_size, progress, retrie
         if man is None:
             if block_size is None:
                 stats.run_time_estimate = _time_one_run(plan)
-                block_size = default_block_size(stats.run_time_estimate, plan.n_runs,
-                                                nworkers)
-            man = {**new_def, "source": plan.source, "scenario_toml": plan.scenario_text(),
-                   "grid": [{"key": a.key, "values": list(a.values), "spec": a.spec,
-                             "dtype": a.dtype} for a in plan.axes],
-                   "block_size": block_size,
-                   "n_blocks": math.ceil(plan.n_runs / block_size),
-                   "n_points": plan.n_points, "n_runs": plan.n_runs,
-                   "runs": "run = point * samples + sample; block b holds runs "
-                           "[b * block_size, (b + 1) * block_size)",
-                   "rng": "numpy default_rng(SeedSequence(seed, spawn_key=(point, sample)))",
-                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                block_size = default_block_size(stats.run_time_estimate, plan.n_runs, nworkers)
+            man = {
+                **new_def,
+                "source": plan.source,
+                "scenario_toml": plan.scenario_text(),
+                "grid": [
+                    {"key": a.key, "values": list(a.values), "spec": a.spec, "dtype": a.dtype}
+                    for a in plan.axes
+                ],
+                "block_size": block_size,
+                "n_blocks": math.ceil(plan.n_runs / block_size),
+                "n_points": plan.n_points,
+                "n_runs": plan.n_runs,
+                "runs": "run = point * samples + sample; block b holds runs "
+                "[b * block_size, (b + 1) * block_size)",
+                "rng": "numpy default_rng(SeedSequence(seed, spawn_key=(point, sample)))",
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            }
             if out is not None:
-                _atomic_write(out / "manifest.json",
-                              lambda f: f.write(json.dumps(man, indent=2).encode() + b"\n"))
+                _atomic_write(
+                    out / "manifest.json",
+                    lambda f: f.write(json.dumps(man, indent=2).encode() + b"\n"),
+                )
         block_size = man["block_size"]
         n_blocks = man["n_blocks"]
         stats.block_size, stats.n_blocks = block_size, n_blocks
@@ -940,20 +1073,24 @@ def _execute(plan, out, resume, workers, scheduler, block_size, progress, retrie
             try:
                 client.run(_warm, plan.scenarios[0])
             except Exception as exc:  # noqa: BLE001 - a worker without formsim, say
-                raise SweepError(f"the workers could not run a simulation ({type(exc).__name__}"
-                                 f": {exc}); install the same formsim on every worker") from exc
+                raise SweepError(
+                    f"the workers could not run a simulation ({type(exc).__name__}"
+                    f": {exc}); install the same formsim on every worker"
+                ) from exc
             setup_s += time.perf_counter() - t0
         stats.setup_s = setup_s
-        bar = _bar(plan.n_runs, sum(_rows(b, block_size, plan.n_runs) for b in done),
-                   progress)
+        bar = _bar(plan.n_runs, sum(_rows(b, block_size, plan.n_runs) for b in done), progress)
         t0 = time.perf_counter()
         try:
             for res in _completed(client, plan, todo, block_size, retries):
                 b = res["block"]
                 if out is not None:
-                    info = {"block": b, "runs": [b * block_size,
-                                                 b * block_size + res["table"].num_rows],
-                            "compute_s": res["compute_s"], "worker": res["worker"]}
+                    info = {
+                        "block": b,
+                        "runs": [b * block_size, b * block_size + res["table"].num_rows],
+                        "compute_s": res["compute_s"],
+                        "worker": res["worker"],
+                    }
                     _write_part(parts / _part_name(b, n_blocks), res["table"], info)
                 else:
                     results[b] = res["table"]
@@ -985,8 +1122,16 @@ def _maybe_client(workers, scheduler, nothing_to_do: bool):
 def _bar(total: int, initial: int, enabled: bool):
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="run", desc="sweep", file=sys.stderr,
-                disable=not enabled, smoothing=0.05, dynamic_ncols=True)
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit="run",
+        desc="sweep",
+        file=sys.stderr,
+        disable=not enabled,
+        smoothing=0.05,
+        dynamic_ncols=True,
+    )
 
 
 def _completed(client, plan: SweepPlan, todo: list[int], block_size: int, retries: int):
@@ -998,8 +1143,16 @@ def _completed(client, plan: SweepPlan, todo: list[int], block_size: int, retrie
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:12]
-    futures = {client.submit(_run_block, _task(plan, b, block_size), retries=retries,
-                             key=f"formsim-block-{b}-{token}", pure=False): b for b in todo}
+    futures = {
+        client.submit(
+            _run_block,
+            _task(plan, b, block_size),
+            retries=retries,
+            key=f"formsim-block-{b}-{token}",
+            pure=False,
+        ): b
+        for b in todo
+    }
     try:
         for fut in as_completed(list(futures)):
             if fut.status == "error":
@@ -1007,8 +1160,10 @@ def _completed(client, plan: SweepPlan, todo: list[int], block_size: int, retrie
                 exc = fut.exception()
                 if isinstance(exc, FormsimError):
                     raise exc
-                raise SweepError(f"block {b} failed: {type(exc).__name__}: {exc}; the "
-                                 "finished blocks are saved, rerun with --resume") from exc
+                raise SweepError(
+                    f"block {b} failed: {type(exc).__name__}: {exc}; the "
+                    "finished blocks are saved, rerun with --resume"
+                ) from exc
             res = fut.result()
             fut.release()
             yield res
@@ -1022,6 +1177,7 @@ def _completed(client, plan: SweepPlan, todo: list[int], block_size: int, retrie
 
 
 # -- summaries ---------------------------------------------------------------
+
 
 def summarize(table, grid_keys: Sequence[str]):
     """Per grid point: runs, ok/collision/diverged counts, successes, success rate, and the
@@ -1039,9 +1195,19 @@ def summarize(table, grid_keys: Sequence[str]):
     conv = table["convergence_time"].to_numpy(zero_copy_only=False).astype(float)[order]
     keys, starts = np.unique(point, return_index=True)
     ends = np.append(starts[1:], point.size)
-    cols: dict[str, list] = {k: [] for k in ("runs", "ok", "collision", "diverged",
-                                             "success", "success_rate",
-                                             "convergence_median", "convergence_p90")}
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "runs",
+            "ok",
+            "collision",
+            "diverged",
+            "success",
+            "success_rate",
+            "convergence_median",
+            "convergence_p90",
+        )
+    }
     for s, e in zip(starts, ends, strict=True):
         st, ok = status[s:e], success[s:e]
         c = conv[s:e][ok]
@@ -1058,8 +1224,9 @@ def summarize(table, grid_keys: Sequence[str]):
     for k in grid_keys:
         out[k] = table[k].take(pa.array(first))
     for k, v in cols.items():
-        typ = pa.int64() if k in ("runs", "ok", "collision", "diverged", "success") \
-            else pa.float64()
+        typ = (
+            pa.int64() if k in ("runs", "ok", "collision", "diverged", "success") else pa.float64()
+        )
         out[k] = pa.array(v, typ)
     return pa.table(out)
 
@@ -1072,8 +1239,9 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def write_summary(table, plan: SweepPlan, out, manifest: dict | None = None, *,
-                  plots: bool = True) -> list[Path]:
+def write_summary(
+    table, plan: SweepPlan, out, manifest: dict | None = None, *, plots: bool = True
+) -> list[Path]:
     """Write ``summary.csv``, ``summary.md`` and, for 2-D grids, heatmap PNGs into ``out``."""
     import pyarrow.csv as pcsv
 
@@ -1087,31 +1255,57 @@ def write_summary(table, plan: SweepPlan, out, manifest: dict | None = None, *,
         written += images
     man = manifest or {}
     n_ok = int(np.sum(table["success"].to_numpy(zero_copy_only=False)))
-    lines = [f"# Sweep: {plan.source}", "",
-             f"- scenario sha256 `{plan.scenario_sha256()[:16]}`, formsim "
-             f"{man.get('formsim_version', '?')}"]
+    lines = [
+        f"# Sweep: {plan.source}",
+        "",
+        f"- scenario sha256 `{plan.scenario_sha256()[:16]}`, formsim "
+        f"{man.get('formsim_version', '?')}",
+    ]
     for a in plan.axes:
-        lines.append(f"- grid `{a.key}` = `{a.spec or ','.join(map(str, a.values))}` "
-                     f"({len(a.values)} values)")
+        lines.append(
+            f"- grid `{a.key}` = `{a.spec or ','.join(map(str, a.values))}` "
+            f"({len(a.values)} values)"
+        )
     if plan.samples:
-        lines.append(f"- {plan.samples} samples per point, init `{plan.init.text()}`, "
-                     f"seed {plan.seed}")
+        lines.append(
+            f"- {plan.samples} samples per point, init `{plan.init.text()}`, seed {plan.seed}"
+        )
     else:
         lines.append("- one run per point from the scenario's initial state")
-    lines.append(f"- {plan.n_runs} runs over {plan.n_points} points in "
-                 f"{man.get('n_blocks', '?')} blocks of {man.get('block_size', '?')}")
+    lines.append(
+        f"- {plan.n_runs} runs over {plan.n_points} points in "
+        f"{man.get('n_blocks', '?')} blocks of {man.get('block_size', '?')}"
+    )
     rate = n_ok / max(1, table.num_rows)
-    lines += [f"- success (status ok and converged by t_final): {n_ok}/{table.num_rows} "
-              f"({100 * rate:.1f} %)", ""]
-    head = ["point", *plan.grid_keys, "runs", "success rate", "median conv. time (s)",
-            "p90 conv. time (s)", "collisions", "diverged"]
+    lines += [
+        f"- success (status ok and converged by t_final): {n_ok}/{table.num_rows} "
+        f"({100 * rate:.1f} %)",
+        "",
+    ]
+    head = [
+        "point",
+        *plan.grid_keys,
+        "runs",
+        "success rate",
+        "median conv. time (s)",
+        "p90 conv. time (s)",
+        "collisions",
+        "diverged",
+    ]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = summ.to_pylist()
     limit = 1000
     for r in rows[:limit]:
-        cells = [r["point"], *(r[k] for k in plan.grid_keys), r["runs"],
-                 f"{100 * r['success_rate']:.1f} %", r["convergence_median"],
-                 r["convergence_p90"], r["collision"], r["diverged"]]
+        cells = [
+            r["point"],
+            *(r[k] for k in plan.grid_keys),
+            r["runs"],
+            f"{100 * r['success_rate']:.1f} %",
+            r["convergence_median"],
+            r["convergence_p90"],
+            r["collision"],
+            r["diverged"],
+        ]
         lines.append("| " + " | ".join(_fmt(c) for c in cells) + " |")
     if len(rows) > limit:
         lines.append(f"\n({len(rows) - limit} more points in summary.csv)")
@@ -1132,11 +1326,11 @@ def _heatmaps(summ, plan: SweepPlan, out: Path) -> list[Path]:
     paths = []
     for col, title, fname in (
         ("success_rate", "success rate", "heatmap_success_rate.png"),
-        ("convergence_median", "median convergence time (s)",
-         "heatmap_convergence_median.png"),
+        ("convergence_median", "median convergence time (s)", "heatmap_convergence_median.png"),
     ):
-        vals = np.array([np.nan if v is None else v for v in summ[col].to_pylist()],
-                        dtype=float).reshape(shape)
+        vals = np.array(
+            [np.nan if v is None else v for v in summ[col].to_pylist()], dtype=float
+        ).reshape(shape)
         fig = Figure(figsize=(1.2 + 0.55 * shape[1] + 2.0, 1.2 + 0.45 * shape[0] + 0.8))
         FigureCanvasAgg(fig)
         ax = fig.add_subplot()
@@ -1144,8 +1338,9 @@ def _heatmaps(summ, plan: SweepPlan, out: Path) -> list[Path]:
         kw = {"vmin": 0.0, "vmax": 1.0} if col == "success_rate" else {}
         cmap = colormaps["viridis"].with_extremes(bad="#cccccc")
         im = ax.imshow(masked, origin="lower", aspect="auto", cmap=cmap, **kw)
-        ax.set_xticks(range(shape[1]), [f"{v:.3g}" for v in a1.values],
-                      rotation=45 if shape[1] > 6 else 0)
+        ax.set_xticks(
+            range(shape[1]), [f"{v:.3g}" for v in a1.values], rotation=45 if shape[1] > 6 else 0
+        )
         ax.set_yticks(range(shape[0]), [f"{v:.3g}" for v in a0.values])
         ax.set_xlabel(a1.key)
         ax.set_ylabel(a0.key)
@@ -1154,9 +1349,15 @@ def _heatmaps(summ, plan: SweepPlan, out: Path) -> list[Path]:
             for i in range(shape[0]):
                 for j in range(shape[1]):
                     if np.isfinite(vals[i, j]):
-                        ax.text(j, i, f"{vals[i, j]:.2g}", ha="center", va="center",
-                                fontsize=7, color="w" if
-                                im.norm(vals[i, j]) < 0.5 else "k")
+                        ax.text(
+                            j,
+                            i,
+                            f"{vals[i, j]:.2g}",
+                            ha="center",
+                            va="center",
+                            fontsize=7,
+                            color="w" if im.norm(vals[i, j]) < 0.5 else "k",
+                        )
         fig.colorbar(im, ax=ax)
         fig.tight_layout()
         path = out / fname
