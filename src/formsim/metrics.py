@@ -1,4 +1,4 @@
-"""Metrics of a run, and the claims C1-C5 of Theorem 1 (EQUATIONS.md §9), with numbers."""
+"""Metrics of a run, and the claims C1-C5 of Theorem 1 (docs/equations.md §9), with numbers."""
 
 from __future__ import annotations
 

@@ -50,7 +50,7 @@ class Kernel(ABC):
 
 
 class LogInverseSquare(Kernel):
-    """``φ = ln(s/h^2) + h^2/s - 1`` (default; EQUATIONS.md §4, the reading of eq. 9).
+    """``φ = ln(s/h^2) + h^2/s - 1`` (default; docs/equations.md §4, the reading of eq. 9).
 
     The log-barrier of Tanner, Jadbabaie & Pappas, shifted to vanish at ``h``.
     ``∂φ/∂s = (s - h^2) / s^2``.

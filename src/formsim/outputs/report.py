@@ -152,13 +152,13 @@ def _render(results: dict, long) -> str:
         "a = 2.5, β = 15, γ = 4, T = 30 s, the printed initial positions and velocities, "
         f"and for Example B the three printed obstacles. Integrator: `{tc.method}`, "
         f"rtol = {tc.rtol:g}, atol = {tc.atol:g}, output every {tc.dt:g} s. The laws are "
-        "those of `EQUATIONS.md`; nothing was tuned to match the paper's figures.",
+        "those of `docs/equations.md`; nothing was tuned to match the paper's figures.",
         "",
         "Agents are numbered from 0 in formsim's data and figures; the paper's Agent k "
         "is formsim's agent k−1, and the paper's h12, h23, h34, h41 are the distances "
         "of pairs (0,1), (1,2), (2,3), (3,0).",
         "",
-        "## Claims of Theorem 1 (EQUATIONS.md §9)",
+        "## Claims of Theorem 1 (docs/equations.md §9)",
         "",
         *_claims_table(results),
         "",

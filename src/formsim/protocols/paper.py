@@ -237,7 +237,7 @@ class PaperProtocol(Protocol):
         return kinetic + self.formation.potential(x) + self.obstacle.potential(x)
 
     def lyapunov_rate(self, x, v, t=0.0):
-        """``dV/dt`` along the closed loop from EQUATIONS.md §9: ``Σ_i v_i · (u_i^v + u_i^r)``.
+        """``dV/dt`` along the closed loop from docs/equations.md §9: ``Σ_i v_i · (u_i^v + u_i^r)``.
 
         Exact when the formation weights are symmetric (``pairs="all"``).
         """

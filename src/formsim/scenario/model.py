@@ -125,7 +125,7 @@ class Scenario:
     graph : Graph
     formation : Formation
     pairs : {"all", "graph"}
-        Which pairs the formation law sums over (EQUATIONS.md §5).
+        Which pairs the formation law sums over (docs/equations.md §5).
     obstacles : tuple of Obstacle
     reference : Reference or None
     collision_distance : float
