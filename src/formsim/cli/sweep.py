@@ -1,4 +1,4 @@
-"""The ``formsim sweep`` command (registered on the ``formsim`` group by ``cli.py``).
+"""The ``formsim sweep`` command (loaded by the ``formsim`` group when it is asked for).
 
 Exit codes as for the rest of the CLI: 0 the sweep finished (runs that ended on an
 event are results, not failures); 2 bad input, including a bad ``--grid`` spec or a
@@ -15,6 +15,14 @@ from pathlib import Path
 import click
 
 from ..errors import FormsimError
+from .options import (
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    no_plots_option,
+    out_option,
+    parse_sets,
+    set_option,
+)
 
 GRID_HELP = (
     "Sweep a scenario key: KEY=START:STOP:COUNT (linear, inclusive), "
@@ -32,13 +40,7 @@ INIT_HELP = (
 @click.command(name="sweep")
 @click.argument("scenario")
 @click.option("--grid", "grids", multiple=True, metavar="KEY=VALUES", help=GRID_HELP)
-@click.option(
-    "--set",
-    "sets",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help="Override a scenario key at every point, e.g. --set time.t_final=5.",
-)
+@set_option(help="Override a scenario key at every point, e.g. --set time.t_final=5.")
 @click.option(
     "--samples",
     type=int,
@@ -71,18 +73,11 @@ INIT_HELP = (
     metavar="N",
     help="Runs per task (default: at least 1000 runs or ~0.5 s of work).",
 )
-@click.option(
-    "--out",
-    "out",
-    type=click.Path(file_okay=False),
-    default="formsim-sweep",
-    show_default=True,
-    help="Output directory.",
-)
+@out_option("formsim-sweep", help="Output directory.")
 @click.option(
     "--resume", is_flag=True, help="Finish the sweep in --out: run only the blocks not yet written."
 )
-@click.option("--no-plots", is_flag=True, help="Skip the heatmaps.")
+@no_plots_option(help="Skip the heatmaps.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary lines.")
 def sweep(
     scenario,
@@ -108,7 +103,6 @@ def sweep(
       formsim sweep paper-b --samples 1000 --scheduler tcp://head:8786 --out mc
     """
     from ..studies.sweep import SweepError, parse_grid_option, run_sweep
-    from . import _parse_sets
 
     if samples is None:
         if seed is not None:
@@ -118,7 +112,7 @@ def sweep(
         "samples": samples,
         "seed": seed,
         "init": init,
-        "sets": _parse_sets(sets),
+        "sets": parse_sets(sets),
         "workers": workers,
         "scheduler": scheduler,
         "out": out,
@@ -132,13 +126,13 @@ def sweep(
         table, stats = run_sweep(scenario, axes, **kwargs)
     except SweepError as exc:
         click.echo(f"error: {exc}", err=True)
-        sys.exit(3)
+        sys.exit(EXIT_INTERNAL)
     except KeyboardInterrupt:
         click.echo(
             f"interrupted: the finished blocks are saved in {out}/; rerun with --resume to finish",
             err=True,
         )
-        sys.exit(130)
+        sys.exit(EXIT_INTERRUPTED)
     if quiet:
         return
     success = table["success"].to_numpy(zero_copy_only=False)

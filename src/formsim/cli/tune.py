@@ -1,4 +1,4 @@
-"""The ``formsim tune`` command (registered on the ``formsim`` group by ``cli.py``).
+"""The ``formsim tune`` command (loaded by the ``formsim`` group when it is asked for).
 
 Exit codes: 0 the trials ran and a feasible best trial exists; 1 no trial is feasible
 (every one ended on an event or broke a constraint; the outputs are written, without
@@ -15,6 +15,16 @@ from pathlib import Path
 import click
 
 from ..errors import FormsimError
+from .options import (
+    EXIT_EVENT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    no_plots_option,
+    out_option,
+    parse_sets,
+    set_option,
+)
 
 PARAM_HELP = (
     "A scenario key to search: KEY=log:LO:HI, KEY=LO:HI, KEY=int:LO:HI or "
@@ -82,13 +92,7 @@ OBJECTIVE_HELP = (
     metavar="METRES",
     help="Constraint: the smallest obstacle clearance δ - r over every run must be at least this.",
 )
-@click.option(
-    "--set",
-    "sets",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help="Fix a scenario key for every trial, e.g. --set time.t_final=30.",
-)
+@set_option(help="Fix a scenario key for every trial, e.g. --set time.t_final=30.")
 @click.option(
     "--storage",
     default=None,
@@ -116,15 +120,8 @@ OBJECTIVE_HELP = (
 @click.option(
     "--sampler", type=click.Choice(["tpe", "random", "qmc"]), default="tpe", show_default=True
 )
-@click.option(
-    "--out",
-    "out",
-    type=click.Path(file_okay=False),
-    default="formsim-tune",
-    show_default=True,
-    help="Output directory.",
-)
-@click.option("--no-plots", is_flag=True, help="Skip history.png and slice.png.")
+@out_option("formsim-tune", help="Output directory.")
+@no_plots_option(help="Skip history.png and slice.png.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def tune(
     scenario,
@@ -157,7 +154,6 @@ def tune(
     """
     from ..studies.tune import TuneError, at_bounds, top_table
     from ..studies.tune import tune as run_tune
-    from . import _parse_sets
 
     if not params:
         raise FormsimError(
@@ -171,7 +167,7 @@ def tune(
         init=init,
         statistic=statistic,
         min_clearance=min_clearance,
-        sets=_parse_sets(sets),
+        sets=parse_sets(sets),
         storage=storage,
         study=study,
         workers=workers,
@@ -184,17 +180,17 @@ def tune(
         res = run_tune(scenario, list(params), **kwargs)
     except TuneError as exc:
         click.echo(f"error: {exc}", err=True)
-        sys.exit(3)
+        sys.exit(EXIT_INTERNAL)
     except KeyboardInterrupt as exc:
         res = exc.args[0] if exc.args else None
         n = f"{res.n_after} trials are" if res is not None else "the finished trials are"
         click.echo(
             f"interrupted: {n} saved in the study; rerun the same command to continue it", err=True
         )
-        sys.exit(130)
+        sys.exit(EXIT_INTERRUPTED)
     if not quiet:
         _report(res, top_table, at_bounds)
-    sys.exit(0 if res.best is not None else 1)
+    sys.exit(EXIT_OK if res.best is not None else EXIT_EVENT)
 
 
 def _report(res, top_table, at_bounds) -> None:

@@ -1,0 +1,41 @@
+"""``formsim bench``: speed against baselines, in one run, as ratios."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from ..errors import FormsimError
+from .options import EXIT_EVENT
+
+
+@click.command()
+@click.option("--quick", is_flag=True, help="Smaller sizes and fewer repeats (CI).")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Also write every measured number to this file.",
+)
+@click.option("--cases", default="paper_b,pairs,batch,sparse", show_default=True)
+def bench(quick, json_path, cases):
+    """Measure speed against baselines in one run and report ratios."""
+    import json
+
+    from ..benchmarks.suite import CASES, run_all
+
+    names = [c.strip() for c in cases.split(",") if c.strip()]
+    for c in names:
+        if c not in CASES:
+            raise FormsimError("--cases", f"unknown case {c!r}; choose from {', '.join(CASES)}")
+    res = run_all(quick=quick, cases=names, echo=click.echo)
+    if json_path:
+        Path(json_path).write_text(json.dumps(res, indent=2, default=float) + "\n")
+        click.echo(f"written to {json_path}")
+    bad = [c for c, r in res["cases"].items() if not r.get("answers_match", True)]
+    if bad:
+        click.echo(f"answers differ in: {', '.join(bad)}", err=True)
+        sys.exit(EXIT_EVENT)

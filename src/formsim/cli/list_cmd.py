@@ -1,0 +1,19 @@
+"""``formsim list``: the built-in scenarios, one line each (a module named ``list``
+would shadow the builtin inside this package)."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command(name="list")
+def list_():
+    """List the built-in scenarios."""
+    from ..scenario import builtin_names, load_scenario
+
+    for name in builtin_names():
+        sc = load_scenario(name)
+        first = sc.description.split(". ")[0].replace("\n", " ")
+        click.echo(
+            f"{name:18s} {sc.n:3d} agents, {sc.dim}-D, {len(sc.obstacles)} obstacles. {first[:70]}"
+        )

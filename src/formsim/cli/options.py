@@ -1,0 +1,97 @@
+"""What every ``formsim`` command shares: exit codes, options, ``KEY=VALUE`` parsing, progress.
+
+Each command module imports from here and from the core, never from the root group
+(:mod:`formsim.cli.root`), so imports go one way: command -> options -> core. The
+option factories take the per-command default and help text, and fix everything
+else (name, destination, type, metavar), so ``--set`` reads the same in every command.
+"""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from contextlib import contextmanager
+
+import click
+
+from ..errors import FormsimError
+
+# 0 ok; 1 a run ended on an event (outputs written) or a study found no feasible
+# trial; 2 bad input; 3 an internal error, or a study that could not finish.
+EXIT_OK, EXIT_EVENT, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+# Interrupted (Ctrl-C): 128 + SIGINT, as a shell reports it.
+EXIT_INTERRUPTED = 130
+
+
+def set_option(help: str | None = None):
+    """``--set KEY=VALUE`` (repeatable), into the parameter ``sets``: scenario overrides."""
+    return click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=help)
+
+
+def out_option(default: str, help: str | None = None):
+    """``--out DIR`` (shown default ``default``), into the parameter ``out``."""
+    return click.option(
+        "--out",
+        "out",
+        type=click.Path(file_okay=False),
+        default=default,
+        show_default=True,
+        help=help,
+    )
+
+
+def no_plots_option(help: str | None = None):
+    """``--no-plots``, a flag into the parameter ``no_plots``."""
+    return click.option("--no-plots", is_flag=True, help=help)
+
+
+def parse_sets(items: tuple[str, ...]) -> dict:
+    """``KEY=VALUE`` pairs; VALUE is read as a TOML value, else taken as a string."""
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise FormsimError("--set", f"{item!r} must look like KEY=VALUE, e.g. time.rtol=1e-10")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        out[key.strip()] = value
+    return out
+
+
+def load_with_sets(scenario: str, sets: tuple[str, ...]):
+    """The scenario ``scenario`` (a built-in name or a path) with the ``--set`` overrides."""
+    from ..scenario import load_scenario
+
+    return load_scenario(scenario, parse_sets(sets))
+
+
+@contextmanager
+def progress_bar(total: float, label: str):
+    """A progress bar over simulated time (``total`` s) that appears only after about a second.
+
+    Yields ``update(t)``, to call with the simulated time reached, in s.
+    """
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=round(total, 6),
+        desc=label,
+        unit="s sim",
+        delay=1.0,
+        leave=False,
+        file=sys.stderr,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| "
+        "{n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
+    )
+    last = [0.0]
+
+    def update(t: float) -> None:
+        bar.update(t - last[0])
+        last[0] = t
+
+    try:
+        yield update
+    finally:
+        bar.close()
