@@ -407,7 +407,7 @@ def test_simulate_batch_trajectories_and_options():
         fs.simulate_batch(sc, x0[:, :3], v0[:, :3])
     with pytest.raises(FormsimError, match=r"^store.*'final' or 'trajectory'"):
         fs.simulate_batch(sc, x0, v0, store="all")
-    with pytest.raises(FormsimError, match=r"^every.*must be a positive integer"):
+    with pytest.raises(FormsimError, match=r"^every \(0\) must be >= 1"):
         fs.simulate_batch(sc, x0, v0, every=0)
 
 

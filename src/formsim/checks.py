@@ -46,6 +46,21 @@ def real_scalar(field: str, value, *, positive=False, nonnegative=False) -> floa
     return x
 
 
+def integer(field: str, value, *, minimum: int | None = None) -> int:
+    """Return ``value`` as a Python ``int``, or raise naming ``field``.
+
+    Python and numpy integers pass; ``bool`` (an ``int`` subclass in Python, but never a
+    count), floats (even ``2.0``) and strings are refused. With ``minimum``, the value
+    must be ``>= minimum``.
+    """
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
+        raise FormsimError(field, f"expected an integer, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise FormsimError(field, f"({value}) must be >= {minimum}")
+    return value
+
+
 def square_matrix(field: str, value, n: int | None = None) -> np.ndarray:
     """Return a finite square float matrix, optionally of size ``n``."""
     arr = real_array(field, value, ndim=2)

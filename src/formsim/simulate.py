@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .backends import compile_count, select_backend
+from .checks import integer
 from .dynamics import ClosedLoop
 from .errors import FormsimError
 from .integrate import solve
@@ -206,8 +207,7 @@ def simulate_batch(
         )
     if store not in ("final", "trajectory"):
         raise FormsimError("store", f"({store!r}) must be 'final' or 'trajectory'")
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise FormsimError("every", f"({every!r}) must be a positive integer")
+    every = integer("every", every, minimum=1)
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from ..checks import real_array, real_scalar
+from ..checks import integer, real_array, real_scalar
 from ..errors import FormsimError
 from ..model.obstacles import Obstacle, ObstacleField
 from ..model.potentials import KERNELS, Kernel
@@ -263,12 +263,6 @@ def _int_array(field_name: str, value, ndim: int = 1) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.int64)
 
 
-def _positive_int(field_name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise FormsimError(field_name, f"({value!r}) must be an integer >= {minimum}")
-    return int(value)
-
-
 def _kernel_code(kernel) -> int:
     if isinstance(kernel, Kernel):
         kernel = getattr(kernel, "name", None) if type(kernel) in KERNELS.values() else None
@@ -434,7 +428,7 @@ class SparseSwarm:
         radius=None,
         detection_radius=None,
     ):
-        d = _positive_int("dim", dim)
+        d = integer("dim", dim, minimum=1)
         if d > 3:
             raise FormsimError("dim", f"({d}) the sparse path supports d = 1, 2 or 3")
         ptr = _int_array("indptr", indptr)
@@ -596,7 +590,7 @@ class SparseSwarm:
             raise FormsimError(
                 "points", f"needs at least 2 points of dimension >= 1, got {p.shape}"
             )
-        k = _positive_int("k", k)
+        k = integer("k", k, minimum=1)
         if k > n - 1:
             raise FormsimError("k", f"({k}) must be at most n - 1 = {n - 1}")
         wgt = real_scalar("weight", weight, positive=True)
@@ -931,7 +925,7 @@ def simulate_sparse(
     """
     t_final = real_scalar("t_final", t_final, positive=True)
     dt = real_scalar("dt", dt, positive=True)
-    every = _positive_int("every", every)
+    every = integer("every", every, minimum=1)
     y = swarm.pack(x0, v0, names=("x0", "v0"))
     st = swarm.stepper(parallel)
     code, i, k, clear = st.check(y)

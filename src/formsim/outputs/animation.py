@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
+from ..checks import integer
 from .plotting import _LEGEND_MAX, agent_colors, agent_labels, formation_edges
 
 __all__ = ["save_animation"]
@@ -50,15 +51,14 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     -------
     Path
         ``path``.
+
+    Raises
+    ------
+    FormsimError
+        ``fps`` or ``max_frames`` is not an integer, or below 1 or 2.
     """
-    if isinstance(fps, bool) or not isinstance(fps, int | np.integer) or fps < 1:
-        raise ValueError(f"fps: ({fps!r}) must be a positive integer")
-    if (
-        isinstance(max_frames, bool)
-        or not isinstance(max_frames, int | np.integer)
-        or max_frames < 2
-    ):
-        raise ValueError(f"max_frames: ({max_frames!r}) must be an integer >= 2")
+    fps = integer("fps", fps, minimum=1)
+    max_frames = integer("max_frames", max_frames, minimum=2)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sc = result.scenario

@@ -8,7 +8,7 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from ..checks import real_scalar
+from ..checks import integer, real_scalar
 from ..errors import ScenarioError
 from ..protocols.build import PROTOCOL_OPTIONS
 
@@ -136,12 +136,7 @@ def _integer(d: dict, key: str, where: str, default: int | None = None, minimum:
         if default is None:
             raise ScenarioError(f"{where}.{key}", "missing required key")
         return default
-    val = d[key]
-    if isinstance(val, bool) or not isinstance(val, int):
-        raise ScenarioError(f"{where}.{key}", f"expected an integer, got {val!r}")
-    if val < minimum:
-        raise ScenarioError(f"{where}.{key}", f"({val}) must be >= {minimum}")
-    return val
+    return integer(f"{where}.{key}", d[key], minimum=minimum)
 
 
 def _string(d: dict, key: str, where: str, default: str | None = None, choices=None) -> str:
