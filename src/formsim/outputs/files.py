@@ -8,13 +8,13 @@ written ``scenario.toml`` reproduces the file byte for byte.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..results import Result
+from .atomic import atomic_write
 
 __all__ = ["summary_dict", "write_run", "SUMMARY_KEYS"]
 
@@ -59,13 +59,6 @@ def summary_dict(result: Result) -> dict:
     }
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
 def write_trajectory_csv(result: Result, path: Path) -> None:
     """Long form: one row per time and agent, ``t, agent, x, y[, z], vx, vy[, vz], ux, ...``."""
     axes = (
@@ -85,7 +78,7 @@ def write_trajectory_csv(result: Result, path: Path) -> None:
 
     buf = io.StringIO()
     np.savetxt(buf, body, delimiter=",", header=",".join(cols), comments="", fmt=fmt)
-    _atomic_write(path, buf.getvalue().encode())
+    atomic_write(path, buf.getvalue().encode())
 
 
 def write_run(
@@ -96,7 +89,7 @@ def write_run(
     out.mkdir(parents=True, exist_ok=True)
     written = []
     summary = out / "summary.json"
-    _atomic_write(
+    atomic_write(
         summary, (json.dumps(summary_dict(result), indent=2, ensure_ascii=False) + "\n").encode()
     )
     written.append(summary)
@@ -114,12 +107,10 @@ def write_run(
     arrays.update({f"u_{k}": a for k, a in result.u_terms.items()})
     if result.u_nominal is not None and not np.array_equal(result.u_nominal, result.u):
         arrays["u_nominal"] = result.u_nominal
-    tmp = out / "trajectory.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, npz)
+    atomic_write(npz, lambda f: np.savez_compressed(f, **arrays))
     written.append(npz)
     toml = out / "scenario.toml"
-    _atomic_write(toml, result.scenario.to_toml().encode())
+    atomic_write(toml, result.scenario.to_toml().encode())
     written.append(toml)
     if plots:
         from .plotting import save_figures
