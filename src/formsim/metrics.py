@@ -2,9 +2,82 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["compute_metrics", "formation_error_series", "velocity_disagreement_series"]
+__all__ = [
+    "METRICS",
+    "CLAIMS",
+    "Metric",
+    "metric_label",
+    "compute_metrics",
+    "formation_error_series",
+    "velocity_disagreement_series",
+]
+
+
+@dataclass(frozen=True)
+class Metric:
+    """What one key of :func:`compute_metrics`'s dict means.
+
+    Attributes
+    ----------
+    unit : str
+        SI unit of the value (``""`` if it has none).
+    label : str
+        A short name for table headers and axis labels (without the unit).
+    description : str
+        One line: how the value is computed.
+    """
+
+    unit: str
+    label: str
+    description: str
+
+
+#: Every numeric metric of a run, in the order :func:`compute_metrics` returns them:
+#: the one table that commands, figures and tests read names, units and labels from.
+METRICS: dict[str, Metric] = {
+    "formation_error": Metric(
+        "m", "final formation error", "max over pairs of | ||x_i - x_j|| - h_ij | at the end"
+    ),
+    "velocity_disagreement": Metric(
+        "m/s", "final velocity disagreement", "max over agents of ||v_i - mean v|| at the end"
+    ),
+    "convergence_time": Metric(
+        "s",
+        "convergence time",
+        "earliest output time after which both errors stay below their tolerances; None if never",
+    ),
+    "min_agent_distance": Metric(
+        "m", "min inter-agent distance", "min over time and pairs of ||x_i - x_j||"
+    ),
+    "min_obstacle_clearance": Metric(
+        "m",
+        "min obstacle clearance",
+        "per obstacle, min over time and agents of δ_ik - r_k (0 at a located contact)",
+    ),
+    "control_effort": Metric(
+        "m²/s³", "control effort", "∫ Σ_i ||u_i||² dt (trapezoid rule on the output grid)"
+    ),
+    "lyapunov_initial": Metric("m²/s²", "initial V", "V of eq. (17) at the first sample"),
+    "lyapunov_final": Metric("m²/s²", "final V", "V of eq. (17) at the last sample"),
+    "lyapunov_max_increase": Metric(
+        "m²/s²", "largest increase of V", "max over consecutive samples of V(t_k+1) - V(t_k)"
+    ),
+    "max_control": Metric("m/s²", "peak ‖u‖", "max over samples and agents of ||u_i||"),
+    "t_final": Metric("s", "end time", "the last sample's time, or the event's"),
+}
+
+#: The claims of Theorem 1 that ``compute_metrics(...)["claims"]`` checks (EQUATIONS.md §9).
+CLAIMS = ("C1", "C2", "C3", "C4", "C5")
+
+
+def metric_label(name: str) -> str:
+    """``"final formation error (m)"``: a metric's label with its unit, if it has one."""
+    m = METRICS[name]
+    return f"{m.label} ({m.unit})" if m.unit else m.label
 
 
 def formation_error_series(x: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -158,4 +231,4 @@ def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstac
         f"max V(t_k+1) - V(t_k) over samples; holds if <= {tol_v:.2g} "
         f"(1e-6 of max(1, V(0))){caveat}",
     )
-    return {"C1": c1, "C2": c2, "C3": c3, "C4": c4, "C5": c5}
+    return dict(zip(CLAIMS, (c1, c2, c3, c4, c5), strict=True))

@@ -15,24 +15,29 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormsimError
-from ..metrics import formation_error_series
+from ..metrics import METRICS, formation_error_series
 from ..protocols.build import PROTOCOL_NAMES
 from ..scenario import Scenario, scenario_from_dict
 from ..simulate import simulate
 
 __all__ = ["COLUMNS", "compare", "write_comparison", "parse_protocols"]
 
-# (column, header, unit)
+#: The metrics compared, in column order; headers and units come from :data:`METRICS`.
+METRIC_COLUMNS = (
+    "convergence_time",
+    "formation_error",
+    "velocity_disagreement",
+    "min_obstacle_clearance",
+    "min_agent_distance",
+    "control_effort",
+    "max_control",
+)
+
+#: (column, header, unit) of the comparison table
 COLUMNS = (
     ("protocol", "protocol", ""),
     ("status", "status", ""),
-    ("convergence_time", "convergence time", "s"),
-    ("formation_error", "final formation error", "m"),
-    ("velocity_disagreement", "final velocity disagreement", "m/s"),
-    ("min_obstacle_clearance", "min obstacle clearance", "m"),
-    ("min_agent_distance", "min inter-agent distance", "m"),
-    ("control_effort", "control effort", "m²/s³"),
-    ("max_control", "peak ‖u‖", "m/s²"),
+    *((k, METRICS[k].label, METRICS[k].unit) for k in METRIC_COLUMNS),
     ("wall_time", "wall time", "s"),
 )
 
@@ -81,18 +86,11 @@ def compare(
 def _row(name: str, r) -> dict:
     m = r.metrics
     clear = m["min_obstacle_clearance"]
-    return {
-        "protocol": name,
-        "status": r.status,
-        "convergence_time": m["convergence_time"],
-        "formation_error": m["formation_error"],
-        "velocity_disagreement": m["velocity_disagreement"],
-        "min_obstacle_clearance": min(clear) if clear else None,
-        "min_agent_distance": m["min_agent_distance"],
-        "control_effort": m["control_effort"],
-        "max_control": m["max_control"],
-        "wall_time": r.stats["wall_time"],
-    }
+    row = {"protocol": name, "status": r.status}
+    row.update({k: m[k] for k in METRIC_COLUMNS})
+    row["min_obstacle_clearance"] = min(clear) if clear else None
+    row["wall_time"] = r.stats["wall_time"]
+    return row
 
 
 def _cell(v) -> str:
