@@ -14,6 +14,7 @@ from itertools import product
 import numpy as np
 import pytest
 from formsim.sweep import (
+    METRIC_COLUMNS,
     default_block_size,
     initial_state,
     load_results,
@@ -25,6 +26,7 @@ from formsim.sweep import (
 )
 
 from formsim import FormsimError, load_scenario, simulate
+from formsim.metrics import METRICS
 
 # Tiny runs (~3 ms each): paper-a over 1 s with loose tolerances; loose metric
 # tolerances so that some runs count as converged.
@@ -269,6 +271,34 @@ def test_resume_refuses_a_different_definition(tmp_path):
     )
     assert stats.blocks_computed == 0 and stats.blocks_resumed == 2
     assert before == {p.name: p.stat().st_mtime_ns for p in (out / "parts").iterdir()}
+
+
+def test_table_columns_come_from_the_metric_table(tmp_path):
+    table = run_sweep("paper-a", {"protocol.beta": [5]}, samples=2, sets=SETS, workers=0)
+    names = table.column_names
+    i = names.index("t_final") + 1
+    assert tuple(names[i : i + len(METRIC_COLUMNS)]) == METRIC_COLUMNS
+    assert set(METRIC_COLUMNS) <= set(METRICS)
+    with pytest.raises(FormsimError, match="'max_control' is not a scenario key"):
+        parse_grid({"max_control": [1, 2]})
+
+
+def test_resume_removes_the_temporaries_of_a_killed_write(tmp_path):
+    out = tmp_path / "s"
+    run_sweep("paper-a", GRID, samples=2, sets=SETS, workers=0, block_size=4, out=out)
+    # What atomic_write leaves behind when its process is killed mid-write.
+    stale = [
+        out / "parts" / ".block-000001.parquet.0123abcd.tmp",
+        out / ".manifest.json.0123abcd.tmp",
+        out / ".summary.md.0123abcd.tmp",
+        out / ".heatmap_success_rate.png.0123abcd.tmp",
+    ]
+    for path in stale:
+        path.write_bytes(b"half a file")
+    mine = out / "notes.tmp"  # not formsim's: left alone
+    mine.write_text("keep")
+    run_sweep("paper-a", GRID, samples=2, sets=SETS, workers=0, out=out, resume=True)
+    assert not any(p.exists() for p in stale) and mine.exists()
 
 
 # -- failures ----------------------------------------------------------------

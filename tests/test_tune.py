@@ -376,6 +376,32 @@ def test_a_best_value_at_a_range_end_is_flagged(near):
     assert at_bounds(prob, None) == []
 
 
+def test_figures_label_the_score_with_the_objectives_unit(near):
+    from formsim.tune import TrialRecord
+
+    from formsim.metrics import METRICS
+    from formsim.studies.tune.figures import tuning_history, tuning_slice
+
+    def rec(n, a, value, feasible=True):
+        return TrialRecord(
+            n, "COMPLETE", value, {"protocol.a": a}, feasible, (0.0,), {}, *[None] * 3
+        )
+
+    done = [rec(0, 1.0, 12.0), rec(1, 3.0, 45.0, feasible=False), rec(2, 5.0, 8.5)]
+    for objective, unit in (
+        ("convergence_time", METRICS["convergence_time"].unit),
+        ("formation_error", METRICS["formation_error"].unit),
+        ("convergence_time=1,control_effort=0.01", ""),  # a sum: the weights carry units
+    ):
+        prob = make_problem(near, [A], objective=objective)
+        assert prob.objective_unit == unit
+        want = f"score ({unit}): " if unit else "score: "
+        want += f"{prob.objective_label} (mean)"
+        hist = tuning_history(prob, done, done[2], "s")
+        assert hist.axes[0].get_ylabel() == want
+        assert tuning_slice(prob, done, done[2], "s").axes[0].get_ylabel() == want
+
+
 @pytest.mark.filterwarnings("ignore:XDG_RUNTIME_DIR is not set")
 def test_postgresql_storage_shared_by_workers_and_commands(near, tmp_path):
     """A real PostgreSQL server (pgserver's bundled binaries), as several machines would

@@ -1,8 +1,8 @@
 """One worker process of ``formsim tune --workers K``.
 
-``python -m formsim.studies.tune_worker PAYLOAD`` loads the pickled arguments of
-:func:`formsim.studies.tune._optimize` and runs its share of the trials against the shared
-storage. The parent forwards a Ctrl-C as SIGUSR1, once, which stops the worker after its
+``python -m formsim.studies.tune.worker PAYLOAD`` loads the pickled arguments of
+:func:`formsim.studies.tune.run._optimize` and runs its share of the trials against the
+shared storage. The parent forwards a Ctrl-C as SIGUSR1, once, which stops the worker after its
 running trial; the terminal's own SIGINT to the process group is ignored, so that a
 worker does not see two.
 """
@@ -22,7 +22,7 @@ def main(path: str) -> None:
     early: list[int] = []
     signal.signal(signal.SIGUSR1, lambda sig, frame: early.append(sig))
     args = pickle.loads(Path(path).read_bytes())
-    from formsim.studies.tune import _optimize
+    from .run import _optimize
 
     if early:
         return
