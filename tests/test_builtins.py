@@ -1,4 +1,11 @@
-"""The built-in scenarios: each loads, and the named departures do what they promise."""
+"""The built-in scenarios: each loads, and each claim its description states holds.
+
+Every built-in's description has an "Outcome, measured" sentence (what the run
+does: where the group ends, that no agent collides, that it forms); the tests below
+check each of those claims, and each stated reason for a departure, against a run.
+Runs are shared through the module-scoped ``run`` fixture, one per scenario and
+override set.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +13,43 @@ import numpy as np
 import pytest
 
 import formsim as fs
+from formsim.metrics import formation_error_series
+
+SQRT2 = float(np.sqrt(2.0))
+
+
+@pytest.fixture(scope="module")
+def run():
+    """``run(name, **overrides)``: the :class:`Result` of that built-in, simulated once."""
+    cache = {}
+
+    def get(name, **overrides):
+        key = (name, tuple(sorted(overrides.items())))
+        if key not in cache:
+            ov = {k.replace("__", "."): v for k, v in overrides.items()}
+            cache[key] = fs.simulate(fs.load_scenario(name, ov or None))
+        return cache[key]
+
+    return get
+
+
+def claim(r, name):
+    """``(holds, tested)`` of claim C1-C5 of a result."""
+    c = r.metrics["claims"][name]
+    return c["holds"], c["tested"]
+
+
+def met_every_obstacle_safely(r):
+    """Every obstacle's detection zone was entered (clearance < R - r) and none was hit."""
+    clear = r.metrics["min_obstacle_clearance"]
+    return r.status == "ok" and all(
+        0 < c < ob.detection_radius - ob.radius
+        for ob, c in zip(r.scenario.obstacles, clear, strict=True)
+    )
+
+
+def centroid_at(r, t):
+    return r.x[np.searchsorted(r.t, t - 1e-9)].mean(axis=0)
 
 
 @pytest.mark.parametrize("name", fs.builtin_names())
@@ -19,15 +63,16 @@ def test_builtin_loads_and_round_trips(name, tmp_path):
     assert sc.description  # every built-in says what it is (and names its departures)
 
 
-def test_paper_b_tracking_meets_its_promise():
-    sc = fs.load_scenario("paper-b-tracking")
-    r = fs.simulate(sc)
-    assert r.status == "ok"
-    clear = r.metrics["min_obstacle_clearance"]
-    for ob, c in zip(sc.obstacles, clear, strict=True):
-        assert 0 < c < ob.detection_radius - ob.radius  # entered every detection zone
-    assert r.metrics["formation_error"] < 0.05
-    assert r.metrics["claims"]["C4"]["holds"] and r.metrics["claims"]["C4"]["tested"]
+@pytest.mark.parametrize("name", fs.builtin_names())
+def test_description_opens_with_a_short_summary(name):
+    # `formsim list` shows the first sentence; at most 70 characters keeps it whole there.
+    desc = fs.load_scenario(name).description
+    assert "\n" not in desc
+    assert len(desc.split(". ")[0]) <= 70
+    assert "Outcome, measured:" in desc  # and the tests below check it
+
+
+# -- paper-a, paper-b: literal, and what they do as printed -----------------------------
 
 
 def test_paper_builtins_are_literal():
@@ -38,6 +83,11 @@ def test_paper_builtins_are_literal():
         assert (sc.protocol.a, sc.protocol.beta, sc.protocol.gamma) == (2.5, 15.0, 4.0)
         assert sc.time.t_final == 30.0 and sc.reference is None
         assert np.array_equal(sc.graph.adjacency, fs.Graph.kind("ring", 4).adjacency)
+        # the square of side 4, ring neighbours on its sides: h12 = h23 = h34 = h41 = 4
+        h = sc.formation.distances
+        assert np.allclose([h[0, 1], h[1, 2], h[2, 3], h[3, 0]], 4.0)
+        assert np.allclose([h[0, 2], h[1, 3]], 4.0 * SQRT2)
+        assert sc.pairs == "all" and sc.actuator.u_max is None
     assert not a.obstacles
     assert [(o.center.tolist(), o.radius, o.detection_radius) for o in b.obstacles] == [
         ([26.0, 16.0], 2.5, 5.5),
@@ -46,8 +96,149 @@ def test_paper_builtins_are_literal():
     ]
 
 
-def test_larger_and_3d_builtins():
-    assert fs.load_scenario("swarm-24").n >= 20
-    r = fs.simulate(fs.load_scenario("octahedron-3d"))
-    assert r.scenario.dim == 3 and r.status == "ok"
+def test_paper_a_does_not_form_and_splits_into_two_pairs(run):
+    r = run("paper-a")
+    assert r.status == "ok"
+    assert claim(r, "C1") == (False, True) and claim(r, "C2") == (True, True)
+    x = r.x[-1]
+    mid_01, mid_23 = (x[0] + x[1]) / 2, (x[2] + x[3]) / 2
+    assert np.linalg.norm(mid_01 - mid_23) > 50.0  # the pairs drift more than 50 m apart
+    assert np.linalg.norm(x[0] - x[1]) < 7.0 and np.linalg.norm(x[2] - x[3]) < 7.0
+
+
+def test_paper_b_never_meets_its_obstacles_and_is_example_a(run):
+    ra, rb = run("paper-a"), run("paper-b")
+    assert rb.status == "ok"
+    for ob, c in zip(rb.scenario.obstacles, rb.metrics["min_obstacle_clearance"], strict=True):
+        assert c > ob.detection_radius - ob.radius  # never within a detection radius
+    assert claim(rb, "C3") == (True, True)
+    assert claim(rb, "C4") == (True, False)  # untested: no obstacle was met
+    assert np.array_equal(rb.x, ra.x)  # position for position
+    assert not np.any(rb.u_terms["obstacle"])
+
+
+# -- paper-b-tracking ------------------------------------------------------------------
+
+
+def test_paper_b_tracking_departures_are_as_described():
+    sc = fs.load_scenario("paper-b-tracking")
+    assert sc.reference.agents == tuple(range(4)) and sc.reference.gain == 2.0
+    assert np.array_equal(sc.velocities, np.zeros((4, 2)))  # at rest
+    assert np.allclose(sc.positions.mean(axis=0), [2.0, 2.0])  # on the square at (2, 2)
+    assert sc.formation.error(sc.positions) == pytest.approx(0.0, abs=1e-12)
+    assert (sc.protocol.a, sc.protocol.beta, sc.protocol.gamma) == (10.0, 15.0, 4.0)
+    assert sc.time.t_final == 80.0
+
+
+def test_paper_b_tracking_meets_its_promise(run):
+    r = run("paper-b-tracking")
+    assert met_every_obstacle_safely(r)  # entered every detection zone, no collision
     assert r.metrics["formation_error"] < 0.05
+    assert claim(r, "C1") == (True, True) and claim(r, "C4") == (True, True)
+    x, v = r.x[-1], r.v[-1]
+    assert x[:, 0].min() > 60.0  # past the field
+    assert np.linalg.norm(v, axis=1).max() < 0.01  # at rest
+    assert np.allclose(x.mean(axis=0), [64.3, 31.7], atol=0.1)  # the TOML comment's point
+
+
+# -- saturated-crossing -----------------------------------------------------------------
+
+
+def test_saturated_crossing_is_paper_b_tracking_saturated():
+    base = fs.load_scenario("paper-b-tracking").to_dict()
+    sc = fs.load_scenario("saturated-crossing")
+    d = sc.to_dict()
+    assert d.pop("actuator") == {"u_max": 2.0, "saturation": "norm"}
+    assert d.pop("time") == {**base.pop("time"), "t_final": 60.0}
+    for key in ("name", "description"):
+        d.pop(key), base.pop(key)
+    assert d == base
+
+
+def test_saturated_crossing_paper_collides_and_cbf_stays_clear(run):
+    sc = fs.load_scenario("saturated-crossing")
+    paper = run("saturated-crossing")
+    assert sc.protocol.name == "paper"
+    assert paper.status == "collision" and paper.event.obstacle == 1
+    cbf = fs.simulate(sc.replace_protocol("paper+cbf"))
+    assert cbf.status == "ok"
+    assert min(cbf.metrics["min_obstacle_clearance"]) > 0
+    assert np.linalg.norm(cbf.u, axis=-1).max() <= 2.0 * (1 + 1e-9)
+
+
+# -- octahedron-3d ----------------------------------------------------------------------
+
+
+def test_octahedron_3d_setup_is_as_described():
+    sc = fs.load_scenario("octahedron-3d")
+    assert (sc.n, sc.dim) == (6, 3)
+    h = sc.formation.distances[np.triu_indices(6, 1)]
+    # regular octahedron of edge 3: 12 edges of 3 m, 3 diagonals of 3√2 m
+    assert np.sum(np.isclose(h, 3.0)) == 12 and np.sum(np.isclose(h, 3.0 * SQRT2)) == 3
+    assert np.array_equal(sc.graph.adjacency, fs.Graph.kind("ring", 6).adjacency)
+    assert np.abs(sc.positions).max() <= 3.0  # the 6 m cube
+    assert sc.reference.agents == (0,) and np.array_equal(sc.reference.velocity, [1, 0.2, 0])
+    assert (sc.protocol.a, sc.protocol.beta) == (10.0, 5.0)
+    assert len(sc.obstacles) == 2 and sc.time.t_final == 60.0
+
+
+def test_octahedron_3d_forms_past_both_obstacles(run):
+    r = run("octahedron-3d")
+    assert met_every_obstacle_safely(r)
+    assert claim(r, "C1") == (True, True) and claim(r, "C4") == (True, True)
+    assert r.metrics["formation_error"] < 0.05
+    x, v = r.x[-1], r.v[-1]
+    assert x[:, 0].min() > 40.0
+    assert np.linalg.norm(v - r.scenario.reference.velocity, axis=1).max() < 0.05
+
+
+def test_octahedron_3d_paper_gains_do_not_form_in_time(run):
+    r = run("octahedron-3d", protocol__a=2.5, protocol__beta=15.0)
+    assert r.metrics["formation_error"] == pytest.approx(2.3, abs=0.05)
+
+
+# -- swarm-24 ---------------------------------------------------------------------------
+
+
+def test_swarm_24_setup_is_as_described():
+    sc = fs.load_scenario("swarm-24")
+    assert (sc.n, sc.dim) == (24, 2)
+    p = sc.formation.points
+    assert len(np.unique(p[:, 0].round(9))) == 6 and len(np.unique(p[:, 1].round(9))) == 4
+    assert np.allclose(np.diff(np.unique(p[:, 0].round(9))), 3.0)  # 6 x 4, spacing 3 m
+    assert np.array_equal(sc.graph.adjacency, fs.Graph.kind("ring", 24).adjacency)
+    assert sc.reference.agents == (0, 12)
+    assert np.allclose(p[[0, 12], 0], p[:, 0].min())  # the leaders are in the rear column
+    assert np.array_equal(sc.reference.velocity, [1.0, 0.0]) and sc.reference.gain == 20.0
+    assert (sc.protocol.a, sc.protocol.beta) == (10.0, 5.0) and sc.time.t_final == 80.0
+    assert [o.center[0] for o in sc.obstacles] == [24.0, 34.0, 30.0]
+
+
+def test_swarm_24_passes_the_field_and_reforms(run):
+    r = run("swarm-24")
+    assert met_every_obstacle_safely(r)  # all three detection zones entered, no collision
+    assert claim(r, "C1") == (True, True) and claim(r, "C4") == (True, True)
+    ef = formation_error_series(r.x, r.scenario.formation.distances)
+    assert ef[np.searchsorted(r.t, 10.0)] < 0.05  # formed within 10 s
+    assert ef.max() == pytest.approx(2.85, abs=0.05)  # bent around the obstacles
+    x, v = r.x[-1], r.v[-1]
+    row = x[5] - x[0]  # agent 0 to agent 5: the grid's first row, along +x in the template
+    assert np.degrees(np.arctan2(row[1], row[0])) == pytest.approx(52.0, abs=1.0)  # turned
+    assert x[:, 0].min() > 50.0  # every agent past the field
+    assert np.linalg.norm(v - [1.0, 0.0], axis=1).max() < 0.05
+
+
+def test_swarm_24_first_version_stalled_in_front_of_obstacle_0(run):
+    r = run("swarm-24", reference__gain=1.0, time__t_final=60.0)
+    assert r.status == "ok" and claim(r, "C1") == (False, True)
+    late = r.t >= 30.0
+    cx = r.x[late].mean(axis=1)[:, 0]
+    assert 12.4 < cx.min() and cx.max() < 14.0  # stalled: x = 12.5-13.9 m from 30 s to 60 s
+    assert centroid_at(r, 30.0)[0] == pytest.approx(13.5, abs=0.1)
+    assert centroid_at(r, 60.0)[0] == pytest.approx(13.5, abs=0.1)
+    assert r.metrics["min_obstacle_clearance"][0] > 1.25  # held off 1.3 m or more
+
+
+def test_swarm_24_paper_gains_do_not_form_in_time(run):
+    r = run("swarm-24", protocol__a=2.5, protocol__beta=15.0)
+    assert r.metrics["formation_error"] == pytest.approx(6.0, abs=0.1)
