@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from formsim.obstacles import Obstacle, ObstacleField
 from formsim.potentials import (
+    KERNEL_CODES,
     KERNELS,
     LogInverse,
     LogInverseSquare,
@@ -119,6 +120,13 @@ def test_get_kernel_and_user_kernel():
         get_kernel("tanner")
     with pytest.raises(TypeError, match="two callables"):
         UserKernel(1.0, lambda s, h: s)
+
+
+def test_kernel_codes_is_one_code_per_named_kernel():
+    # The compiled backends' table: every named kernel, distinct small integer codes.
+    assert set(KERNEL_CODES) == set(KERNELS)
+    assert sorted(KERNEL_CODES.values()) == list(range(len(KERNELS)))
+    assert KERNEL_CODES == {"log-inverse-square": 0, "log-inverse": 1}
 
 
 def test_velocity_adjust_is_bounded_with_peak_beta_over_2():

@@ -20,6 +20,7 @@ __all__ = [
     "LogInverse",
     "UserKernel",
     "KERNELS",
+    "KERNEL_CODES",
     "get_kernel",
     "velocity_adjust",
     "obstacle_potential",
@@ -113,6 +114,12 @@ KERNELS: dict[str, type[Kernel]] = {
     LogInverseSquare.name: LogInverseSquare,
     LogInverse.name: LogInverse,
 }
+
+#: The integer code of each named kernel in the compiled backends (:mod:`formsim.backends`),
+#: the one table both read. Each backend branches on these numbers in its own file and
+#: checks them against this table when it is imported (numba's cache would not notice an
+#: edit here).
+KERNEL_CODES: dict[str, int] = {LogInverseSquare.name: 0, LogInverse.name: 1}
 
 
 def get_kernel(kernel) -> Kernel:
