@@ -226,3 +226,63 @@ def test_max_steps():
     sol = solve(linear, np.array([0.0, T]), Y0, "rk4", dt=0.01, max_steps=10)
     assert sol.status == "failed" and "gave up after 10 steps" in sol.message
     assert sol.nsteps == 10
+
+
+# -- the fixed-step grid and the outcomes table ----------------------------
+
+
+@pytest.mark.parametrize(
+    "t_final, dt", [(1.0, 0.3), (30.0, 0.01), (0.3, 0.1), (1.0, 1 / 3), (7.0, 0.7), (0.337, 0.01)]
+)
+def test_fixed_step_grid_is_one_rule(t_final, dt):
+    """output_grid, the RK4 stepper's step ends and fixed_step_count agree exactly."""
+    from formsim.integrate.rk import LAST_STEP_SLACK, fixed_step_count, fixed_step_end
+
+    n = fixed_step_count(t_final, dt)
+    ends = [fixed_step_end(0.0, k, dt, t_final) for k in range(n + 1)]
+    np.testing.assert_array_equal(output_grid(t_final, dt), ends)
+    assert ends[-1] == t_final and t_final - ends[-2] > LAST_STEP_SLACK * dt
+    sol = solve(lambda t, y: -y, output_grid(t_final, dt), np.array([1.0]), "rk4", dt=dt)
+    assert sol.nsteps == n and sol.t[-1] == t_final
+
+
+def test_fixed_step_end_drops_a_sliver_of_a_last_step():
+    from formsim.integrate.rk import fixed_step_count, fixed_step_end
+
+    dt = 0.1
+    assert fixed_step_end(0.0, 3, dt, 0.3 + 1e-12) == 0.3 + 1e-12  # within 1e-9 dt: the bound
+    assert fixed_step_end(0.0, 3, dt, 0.3 + 1e-6) == 3 * dt  # beyond it: a short last step
+    assert fixed_step_count(0.3 + 1e-12, dt) == 3 and fixed_step_count(0.3 + 1e-6, dt) == 4
+    assert fixed_step_end(1.0, 5, dt, 9.0) == 1.0 + 5 * dt  # t0 + k dt, not a running sum
+
+
+def test_outcomes_table():
+    from formsim.integrate.outcomes import RESULT_STATUS, Outcome
+
+    assert {o.status for o in Outcome} == {"ok", "event", "failed"}
+    assert len({o.template for o in Outcome}) == len(Outcome)  # no aliased members
+    assert {o.status: o.result_status for o in Outcome} == RESULT_STATUS
+    fields = dict(t=0.5, t0=0.25, t1=0.75, agent=1, obstacle=2, i=3, j=4, radius=1.5)
+    fields.update(distance=2.5, min_step=1e-15, max_steps=9, reason="why")
+    for o in Outcome:
+        assert "{" not in o.message(**fields)
+    assert Outcome.MAX_STEPS.message(max_steps=9, t=0.5) == "gave up after 9 steps at t=0.5 s"
+
+
+def test_driver_messages_are_the_outcomes_messages():
+    from formsim.integrate.outcomes import Outcome
+
+    def fun(t, y):
+        return np.where(y < 0.95, np.array([2.0]), np.inf)
+
+    sol = solve(fun, output_grid(1.0, 0.1), np.array([0.0]), "rk4", dt=0.1)
+    assert sol.message == Outcome.FIXED_STEP_NONFINITE.message(t0=0.4, t1=0.5)
+    assert sol.status == Outcome.FIXED_STEP_NONFINITE.status
+    sol = solve(linear, np.array([0.0, T]), Y0, "rk4", dt=0.01, max_steps=10)
+    assert sol.message == Outcome.MAX_STEPS.message(max_steps=10, t=0.1)
+    bad = solve(
+        lambda t, y: np.array([np.inf]), np.array([0.0, 1.0]), np.array([1.0]), "rk4", dt=0.1
+    )
+    assert (bad.status, bad.message) == ("failed", Outcome.INITIAL_NONFINITE.message(t=0.0))
+    ok = solve(linear, output_grid(T, 0.1), Y0, "rk4", dt=0.1)
+    assert (ok.status, ok.message) == (Outcome.OK.status, Outcome.OK.message())

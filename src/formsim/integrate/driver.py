@@ -9,15 +9,16 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .events import Event, EventRecord
-from .rk import RK4, DormandPrince, StepFailed
+from .outcomes import CHORD_NOTE, Outcome
+from .rk import RK4, DormandPrince, StepFailed, fixed_step_count
 
-__all__ = ["METHODS", "Solution", "solve", "output_grid"]
+__all__ = ["METHODS", "EVENT_PROBES", "Solution", "solve", "output_grid"]
 
 METHODS = {"rk4": RK4, "dopri5": DormandPrince}
 
-# Interior points of each accepted step where event functions are also checked,
-# so that an excursion that starts and ends within one step is not missed.
-_EVENT_PROBES = (0.25, 0.5, 0.75)
+#: Interior points (fractions of the step) of each accepted step where event functions are
+#: also checked, so that an excursion that starts and ends within one step is not missed.
+EVENT_PROBES = (0.25, 0.5, 0.75)
 
 
 @dataclass(frozen=True)
@@ -47,13 +48,12 @@ class Solution:
 
 
 def output_grid(t_final: float, dt: float) -> np.ndarray:
-    """``0, dt, 2 dt, ...`` up to ``t_final``, with ``t_final`` itself always last."""
-    k = int(np.floor(t_final / dt + 1e-9))
-    t = dt * np.arange(k + 1)
-    if t_final - t[-1] > 1e-9 * dt:
-        t = np.append(t, t_final)
-    else:
-        t[-1] = t_final
+    """``0, dt, 2 dt, ...`` up to ``t_final``, with ``t_final`` itself always last.
+
+    The points are the fixed-step ends of :func:`~formsim.integrate.rk.fixed_step_end` from 0.
+    """
+    t = dt * np.arange(fixed_step_count(t_final, dt) + 1)
+    t[-1] = t_final
     return t
 
 
@@ -132,15 +132,16 @@ def solve(
     out_y[0] = y0
     n_out = 1
     g_prev = [ev.g(t0, y0) for ev in events]
-    status, message, record = "ok", "", None
+    status, message, record = Outcome.OK.status, Outcome.OK.message(), None
     with np.errstate(all="ignore"):
         f0 = np.asarray(fun(t0, y0), dtype=float)
     if not np.isfinite(f0).all():
+        outcome = Outcome.INITIAL_NONFINITE
         return Solution(
             t_eval[:1].copy(),
             out_y[:1].copy(),
-            "failed",
-            f"non-finite right-hand side at the initial state (t={t0:g} s)",
+            outcome.status,
+            outcome.message(t=t0),
             None,
             1,
             0,
@@ -150,15 +151,15 @@ def solve(
     nsteps = 0
     while stepper.t < t_end:
         if nsteps >= max_steps:
-            status = "failed"
-            message = f"gave up after {max_steps} steps at t={stepper.t:.6g} s"
+            outcome = Outcome.MAX_STEPS
+            status, message = outcome.status, outcome.message(max_steps=max_steps, t=stepper.t)
             break
         t_before = stepper.t
         try:
             with np.errstate(all="ignore"):
                 msg = stepper.step()
         except StepFailed as exc:
-            status, message = "failed", str(exc)
+            status, message = "failed", str(exc)  # worded by the stepper, from Outcome
             if exc.states and events:
                 # A state the failed step passed through may show a contact: it wins.
                 record = _event_on_chord(events, t_before, stepper.y, exc.states)
@@ -167,12 +168,12 @@ def solve(
             break
         nsteps += 1
         if msg is not None or getattr(stepper, "status", "running") == "failed":
-            status = "failed"
-            message = f"scipy solver failed at t={t_before:.9g} s: {msg}"
+            outcome = Outcome.SCIPY_FAILED
+            status, message = outcome.status, outcome.message(t=t_before, reason=msg)
             break
         if not np.isfinite(stepper.y).all():
-            status = "failed"
-            message = f"non-finite state in the step from t={t_before:.9g} s"
+            outcome = Outcome.STEP_NONFINITE
+            status, message = outcome.status, outcome.message(t=t_before)
             break
         dense = stepper.dense_output() if events or n_out < t_eval.size else None
         t_stop, y_stop = stepper.t, stepper.y
@@ -196,13 +197,14 @@ def solve(
         if progress is not None:
             progress(stepper.t)
     if status == "ok" and n_out < t_eval.size:  # pragma: no cover - defensive
-        status, message = "failed", "integration ended before the last output time"
+        status, message = Outcome.ENDED_EARLY.status, Outcome.ENDED_EARLY.message()
     ys = out_y[:n_out]
     bad = ~np.isfinite(ys).all(axis=1)
     if bad.any():  # dense output overshoot can only come from a broken stepper
         n_out = int(np.argmax(bad))
         ys = out_y[:n_out]
-        status, message = "failed", message or "non-finite interpolated state"
+        status = Outcome.SAMPLE_NONFINITE.status
+        message = message or Outcome.SAMPLE_NONFINITE.message()
     return Solution(
         t_eval[:n_out].copy(),
         ys.copy(),
@@ -218,7 +220,7 @@ def solve(
 def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
     """First crossing of ``ev.g`` in ``(t0, t1]``, as ``(t, y)``, or ``None``."""
     h = t1 - t0
-    probes = [t0 + th * h for th in _EVENT_PROBES]
+    probes = [t0 + th * h for th in EVENT_PROBES]
     values = [ev.g(t, dense(t)) for t in probes] + [ev.g(t1, y1)]
     times = probes + [t1]
     ta, ga = t0, g0
@@ -276,7 +278,7 @@ def _event_on_chord(events, t0, y0, states):
 
             hit = _refine(ev, dense, t0, ev.g(t0, y0), t1, ev.g(t1, y1), t1, y1)
             if best is None or hit[0] < best.t:
-                msg = ev.describe(hit[0], hit[1]) + " (located on a chord of a failed step)"
+                msg = ev.describe(hit[0], hit[1]) + CHORD_NOTE
                 best = EventRecord(ev.name, hit[0], hit[1], msg)
         if best is not None:
             return best

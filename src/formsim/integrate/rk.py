@@ -9,11 +9,50 @@ flat state vector ``y``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["RungeKutta", "RK4", "DormandPrince", "StepFailed"]
+from .outcomes import Outcome
+
+__all__ = [
+    "RungeKutta",
+    "RK4",
+    "DormandPrince",
+    "StepFailed",
+    "LAST_STEP_SLACK",
+    "fixed_step_end",
+    "fixed_step_count",
+]
 
 SAFETY, MIN_FACTOR, MAX_FACTOR = 0.9, 0.2, 10.0
+
+#: Fixed-step grid slack, in units of ``dt``: a step that would end within
+#: ``LAST_STEP_SLACK * dt`` of the bound ends on the bound (no sliver of a last step).
+LAST_STEP_SLACK = 1e-9
+
+
+def fixed_step_end(t0: float, k: int, dt: float, t_bound: float) -> float:
+    """End of the ``k``-th fixed step from ``t0``: ``t0 + k dt``, or ``t_bound`` beyond it
+    or within ``LAST_STEP_SLACK * dt`` of it.
+
+    Step ends are ``t0 + k dt``, not accumulated sums, so they land on the output grid
+    (:func:`formsim.integrate.output_grid`). The compiled backend applies the same rule with
+    the same :data:`LAST_STEP_SLACK`.
+    """
+    t_new = min(t0 + k * dt, t_bound)
+    if t_bound - t_new < LAST_STEP_SLACK * dt:
+        t_new = t_bound
+    return t_new
+
+
+def fixed_step_count(span: float, dt: float) -> int:
+    """Number of fixed steps of size ``dt`` that cover ``span``: the last one may be short,
+    but not shorter than ``LAST_STEP_SLACK * dt`` (it is dropped then)."""
+    k = int(math.floor(span / dt + LAST_STEP_SLACK))
+    if span - k * dt > LAST_STEP_SLACK * dt:
+        k += 1
+    return k
 
 
 class StepFailed(RuntimeError):
@@ -116,20 +155,15 @@ class RungeKutta:
         self.nsteps += 1
 
     def _step_fixed(self) -> None:
-        # Step ends are t0 + k dt, not accumulated sums, so they land on the output grid.
         self._k_fixed += 1
-        t_new = min(self._t0 + self._k_fixed * self.dt, self.t_bound)
-        if self.t_bound - t_new < 1e-9 * self.dt:
-            t_new = self.t_bound
+        t_new = fixed_step_end(self._t0, self._k_fixed, self.dt, self.t_bound)
         h = t_new - self.t
         with np.errstate(all="ignore"):
             y_new, f_new = self._rk_step(self.t, self.y, self.f, h)
         if not (np.isfinite(y_new).all() and np.isfinite(f_new).all()):
             states = sorted(self._stages + [(t_new, y_new)], key=lambda p: p[0])
             finite = [(ts, ys) for ts, ys in states if np.isfinite(ys).all()]
-            raise StepFailed(
-                f"non-finite state in the fixed step from t={self.t:.6g} to t={t_new:.6g}", finite
-            )
+            raise StepFailed(Outcome.FIXED_STEP_NONFINITE.message(t0=self.t, t1=t_new), finite)
         self._accept(t_new, y_new, f_new, h)
 
     def _step_adaptive(self) -> None:
@@ -140,7 +174,7 @@ class RungeKutta:
         exponent = -1.0 / (self.error_order + 1)
         while True:
             if h < min_step:
-                raise StepFailed(f"step size fell below {min_step:.3g} s at t={t:.9g}")
+                raise StepFailed(Outcome.STEP_UNDERFLOW.message(min_step=min_step, t=t))
             t_new = t + h
             if t_new > self.t_bound or self.t_bound - t_new < min_step:
                 t_new = self.t_bound
