@@ -382,3 +382,175 @@ def test_pair_loop_compiles_to_packed_vector_code(tmp_path):
     )
     assert res.returncode == 0, res.stderr[-2000:]
     assert int(res.stdout.split()[-1]) > 0
+
+
+# -- one spelling per law, one table per vocabulary ---------------------------
+
+
+def _foreign_calls(dispatcher, home: str) -> list[str]:
+    """Compiled functions defined outside the file ``home`` that ``dispatcher`` calls.
+
+    A callee is found by name: a global or closure variable of the function (or of the
+    code nested in it), or an attribute of a module it names.
+    """
+    import inspect
+    import types
+
+    from numba.core.dispatcher import Dispatcher
+
+    py = dispatcher.py_func
+    names: set[str] = set()
+    todo = [py.__code__]
+    while todo:
+        code = todo.pop()
+        names.update(code.co_names)
+        todo.extend(c for c in code.co_consts if isinstance(c, types.CodeType))
+    objs = [py.__globals__.get(n) for n in names]
+    objs += [cell.cell_contents for cell in py.__closure__ or ()]
+    modules = [o for o in objs if isinstance(o, types.ModuleType)]
+    objs += [getattr(m, n, None) for m in modules for n in names]
+    return sorted(
+        {
+            o.py_func.__qualname__
+            for o in objs
+            if isinstance(o, Dispatcher) and inspect.getsourcefile(o.py_func) != home
+        }
+    )
+
+
+def _backend_dispatchers(module) -> list:
+    """The module's own compiled functions, with those its factories return in tuples."""
+    import inspect
+
+    from numba.core.dispatcher import Dispatcher
+
+    found = []
+    for obj in vars(module).values():
+        for o in obj if isinstance(obj, tuple) else (obj,):
+            if isinstance(o, Dispatcher) and inspect.getsourcefile(o.py_func) == module.__file__:
+                found.append(o)
+    return found
+
+
+def test_the_foreign_call_check_sees_calls_into_another_file():
+    import numba
+
+    from formsim.backends.dense import _kernel_ds
+
+    @numba.njit
+    def via_module(s):
+        return C._kernel_ds(0, s, 1.0)
+
+    @numba.njit
+    def via_name(s):
+        return _kernel_ds(0, s, 1.0)
+
+    @numba.njit
+    def own(s):
+        return via_name(s)
+
+    assert _foreign_calls(via_module, __file__) == ["_kernel_ds"]
+    assert _foreign_calls(via_name, __file__) == ["_kernel_ds"]
+    assert _foreign_calls(own, __file__) == []
+
+
+def test_no_compiled_function_in_backends_calls_one_from_another_file():
+    """numba's cache does not notice edits in another file that a cached function calls
+    (see the backends' module notes), so each backend keeps its compiled calls in its file."""
+    import importlib
+    import pkgutil
+
+    import formsim.backends as pkg
+
+    counts = {}
+    for info in pkgutil.iter_modules(pkg.__path__):
+        module = importlib.import_module(f"{pkg.__name__}.{info.name}")
+        dispatchers = _backend_dispatchers(module)
+        counts[info.name] = len(dispatchers)
+        for disp in dispatchers:
+            assert _foreign_calls(disp, module.__file__) == [], (info.name, disp.__name__)
+    assert counts["dense"] >= 30 and counts["sparse"] >= 9  # the check saw the kernels
+
+
+@pytest.mark.parametrize("name", ["log-inverse-square", "log-inverse"])
+def test_scalar_kernel_law_is_the_numpy_kernel_bit_for_bit(name):
+    """Under its code in KERNEL_CODES, the compiled ∂φ/∂s is the kernel's ``ds`` (same
+    operations, so the same bits)."""
+    from formsim.model.potentials import KERNEL_CODES, KERNELS
+
+    rng = np.random.default_rng(3)
+    s, h = rng.uniform(0.01, 30.0, 200), rng.uniform(0.5, 5.0, 200)
+    got = np.array([C._kernel_ds(KERNEL_CODES[name], si, hi) for si, hi in zip(s, h, strict=True)])
+    np.testing.assert_array_equal(got, KERNELS[name]().ds(s, h))
+
+
+def test_scalar_velocity_and_obstacle_laws_equal_the_numpy_laws():
+    """Ψ (eq. 12) and the obstacle gradient factor (eq. 14) against formsim.model.potentials."""
+    from formsim.model.potentials import obstacle_potential_ds, velocity_adjust
+
+    rng = np.random.default_rng(4)
+    e = rng.normal(size=(50, 3))
+    ee = (e * e).sum(-1)
+    got = np.array(
+        [[C._velocity_adjust(2.5, ek, q) for ek in ei] for ei, q in zip(e, ee, strict=True)]
+    )
+    np.testing.assert_allclose(got, velocity_adjust(e, 2.5), rtol=1e-15, atol=0)
+    r, big_r, gamma = 0.5, 2.0, 4.0
+    q = rng.uniform(0.3, 4.0, 100)
+    c = -2.0 * gamma * (big_r**2 - r**2)
+    got = np.array([C._obstacle_ds2(c, r * r, big_r * big_r, qi) for qi in q])
+    want = 2.0 * obstacle_potential_ds(q, r, big_r, gamma)
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
+
+
+def test_status_codes_and_messages_come_from_the_outcomes_table():
+    from formsim.integrate.outcomes import CHORD_NOTE, Outcome
+
+    assert C.STATUS_NAMES == {
+        C.OK: "ok",
+        C.EVENT_OBSTACLE: "event",
+        C.EVENT_AGENTS: "event",
+        **{code: "failed" for code in range(C.FAIL_FIXED, C.FAIL_INIT + 1)},
+    }
+    sc = load_scenario("paper-b")
+    ii, ff = np.zeros(C._NI, dtype=np.int64), np.array([1.25, 0.5, 3.75, 0.0])
+    ii[C.I_EVA], ii[C.I_EVB] = 3, 1
+    want = {
+        C.OK: "",
+        C.EVENT_OBSTACLE: Outcome.EVENT_OBSTACLE.message(
+            t=1.25, agent=3, obstacle=1, radius=sc.obstacles[1].radius
+        ),
+        C.EVENT_AGENTS: Outcome.EVENT_AGENTS.message(
+            t=1.25, i=3, j=1, distance=sc.collision_distance
+        ),
+        C.FAIL_FIXED: "non-finite state in the fixed step from t=0.5 to t=3.75",
+        C.FAIL_UNDERFLOW: "step size fell below 0.5 s at t=3.75",
+        C.FAIL_MAXSTEPS: "gave up after 12 steps at t=0.5 s",
+        C.FAIL_NONFINITE: "non-finite state in the step from t=0.5 s",
+        C.FAIL_ENDED: "integration ended before the last output time",
+        C.FAIL_INIT: "non-finite right-hand side at the initial state (t=0.5 s)",
+    }
+    for code, text in want.items():
+        for chord in (0, 1):
+            ii[C.I_STATUS], ii[C.I_CHORD] = code, chord
+            note = CHORD_NOTE if chord and code in (C.EVENT_OBSTACLE, C.EVENT_AGENTS) else ""
+            assert C._message(sc, ii, ff, 12) == text + note
+
+
+def test_event_outcomes_word_events_as_the_closed_loop_does():
+    """The numpy path words its collision events in ClosedLoop.events; the table's text
+    (which the compiled path uses) must be the same."""
+    from formsim.integrate.outcomes import Outcome
+
+    d = load_scenario("paper-b").to_dict()
+    d["events"] = {"collision_distance": 0.75}
+    sc = scenario_from_dict(d)
+    loop = ClosedLoop(sc)
+    y = _state(sc)
+    obstacle, agents = loop.events()
+    i, k = loop.obstacle_contact(y)
+    assert obstacle.describe(2.5, y) == Outcome.EVENT_OBSTACLE.message(
+        t=2.5, agent=i, obstacle=k, radius=sc.obstacles[k].radius
+    )
+    i, j = loop.agent_contact(y)
+    assert agents.describe(2.5, y) == Outcome.EVENT_AGENTS.message(t=2.5, i=i, j=j, distance=0.75)

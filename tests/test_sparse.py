@@ -333,3 +333,82 @@ def test_validation_of_constructors_and_runs():
     with pytest.raises(FormsimError) as exc:
         rk4_step(np.zeros(12), 0.1, sw, out=np.zeros(12, dtype=np.float32))
     assert exc.value.field == "out"
+
+
+# -- one spelling per law, one table per vocabulary ---------------------------
+
+
+@pytest.mark.parametrize("name", KERNELS)
+def test_scalar_laws_equal_the_numpy_laws(name):
+    """The sparse path's laws, under the codes of KERNEL_CODES, against
+    formsim.model.potentials: ∂φ/∂s bit for bit (same operations), Ψ and eq. (14) to
+    rounding."""
+    from formsim.backends import sparse as S
+    from formsim.model.potentials import (
+        KERNEL_CODES,
+        KERNELS,
+        obstacle_potential_ds,
+        velocity_adjust,
+    )
+
+    assert S.KERNEL_CODES is KERNEL_CODES  # one table for both backends
+    rng = np.random.default_rng(5)
+    s, h = rng.uniform(0.01, 30.0, 200), rng.uniform(0.5, 5.0, 200)
+    got = np.array([S._kernel_ds(KERNEL_CODES[name], si, hi) for si, hi in zip(s, h, strict=True)])
+    np.testing.assert_array_equal(got, KERNELS[name]().ds(s, h))
+    e = rng.normal(size=(50, 2))
+    got = np.array([S._velocity_gain(15.0 * 0.5, q) for q in (e * e).sum(-1)])[:, None] * e
+    np.testing.assert_allclose(got, 0.5 * velocity_adjust(e, 15.0), rtol=1e-15, atol=0)
+    r, big_r, gamma = 0.3, 2.0, 4.0
+    q = rng.uniform(0.1, 4.0, 100)
+    got = np.array([S._obstacle_ds2(gamma, r * r, big_r * big_r, qi) for qi in q])
+    want = 2.0 * obstacle_potential_ds(q, r, big_r, gamma)
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
+
+
+def test_rk4_step_uses_the_rk4_tableau():
+    """The sparse stepper is classical RK4 with the weights of integrate.rk.RK4 (each stage
+    from the previous slope only), the same bits as those steps written out in numpy."""
+    from formsim.integrate.rk import RK4
+
+    A = RK4.A
+    np.testing.assert_array_equal(A, np.diag(np.diag(A, -1), -1))  # only the subdiagonal
+    np.testing.assert_array_equal(RK4.C[1:], np.diag(A, -1))
+    sc, sw, _ = _case(2, KERNELS[1], seed=6, random_weights=True)
+    y, h = sw.pack(sc.positions, sc.velocities), 0.013
+    k1 = rhs(y, sw)
+    k2 = rhs(y + (A[1, 0] * h) * k1, sw)
+    k3 = rhs(y + (A[2, 1] * h) * k2, sw)
+    k4 = rhs(y + (A[3, 2] * h) * k3, sw)
+    b = RK4.B
+    want = y + h * (((b[0] * k1 + b[1] * k2) + b[2] * k3) + b[3] * k4)
+    np.testing.assert_array_equal(rk4_step(y, h, sw), want)
+
+
+def test_run_grid_and_messages_come_from_the_shared_tables():
+    """Sample times are the fixed-step grid of integrate.rk (as output_grid); the messages
+    are Outcome's."""
+    from formsim.integrate import output_grid
+    from formsim.integrate.outcomes import Outcome
+
+    sc, sw, _ = _case(2, KERNELS[0], seed=3)
+    res = simulate_sparse(sw, sc.positions, sc.velocities, 0.337, 0.01)
+    np.testing.assert_array_equal(res.t, output_grid(0.337, 0.01))
+    assert (res.status, res.message) == ("ok", Outcome.REACHED_T_FINAL.message())
+    sw, x0, v0 = _line_swarm(gamma=0.0)
+    res = simulate_sparse(sw, x0, v0, 3.0, 0.05)
+    ev = res.event
+    (agent,) = ev.agents
+    dist = float(np.linalg.norm(ev.x[agent] - sw.centers[0]))
+    assert res.status == Outcome.STEP_END_OBSTACLE.result_status == "collision"
+    want = Outcome.STEP_END_OBSTACLE.message(
+        t=ev.t, agent=agent, obstacle=0, distance=dist, radius=0.5
+    )
+    assert res.message == want
+    sw, x0, v0 = _line_swarm(gamma=4.0)
+    x0 = x0.copy()
+    x0[1] = x0[0]
+    res = simulate_sparse(sw, x0, v0, 1.0, 0.05)
+    assert res.status == Outcome.STEP_DIVERGED.result_status == "diverged"
+    want = Outcome.STEP_DIVERGED.message(t0=0.0, t1=0.05, agent=res.event.agents[0])
+    assert res.message == want

@@ -5,7 +5,14 @@ This module reproduces the readable numpy reference step for step:
 steppers, their error control and dense output) and :func:`formsim.integrate.solve`
 (output sampling, events with their rate-bound scan and Brent refinement, events on the
 chord of a failed fixed step, failures). Entry points: :func:`params_from_scenario`,
-:func:`rhs`, :func:`solve_compiled`, :func:`solve_batch_compiled`.
+:func:`rhs`, :func:`solve_compiled`, :func:`solve_batch_compiled`. ``tests/test_compiled.py``
+pins this module to the reference.
+
+Each law is one scalar ``@njit`` function that every loop calls: the formation kernel's
+``∂φ/∂s`` (:func:`_kernel_ds`, eqs. 9-10), the velocity adjust function ``Ψ``
+(:func:`_velocity_adjust`, eq. 12) and the obstacle gradient (:func:`_obstacle_ds2`, eq. 14),
+twins of :mod:`formsim.model.potentials`. Run outcomes and their messages come from
+:class:`formsim.integrate.outcomes.Outcome`.
 
 Layout and summation order
 --------------------------
@@ -42,6 +49,21 @@ threaded right-hand side is only compiled when first used: :func:`_fun` branches
 recursive (numba cannot cache it). Cold cache on this machine: about 2 s for
 :func:`rhs`, 16 s for the first :func:`solve_compiled`, 9 s more for the batch, 14 s
 more for the threaded path; a warm cache loads in well under a second.
+
+numba's cache
+-------------
+Every kernel is cached (``cache=True``), and numba checks a cached function against its
+own source file only (and a closure's free variables): it does NOT notice an edit in
+ANOTHER file to a function that the cached one calls, whose code it holds inlined. So the
+``@njit`` functions here call only ``@njit`` functions of this file: the scalar laws are
+spelled here, not shared with :mod:`formsim.backends.sparse` (``tests/test_compiled.py``
+checks that no compiled function in ``backends/`` calls one from another file). Globals
+read by the kernels are frozen into the cache in the same way, so the status codes and
+the kernel codes tested in :func:`_kernel_ds` are this file's own literals (a test pins
+the latter to ``KERNEL_CODES``). The Runge-Kutta tableau, its step-size control constants and
+``LAST_STEP_SLACK`` are read from :mod:`formsim.integrate.rk`, the event probes from
+:mod:`formsim.integrate.driver`: after editing those, delete this module's cache
+(``backends/__pycache__/dense.*.nbi`` and ``.nbc``).
 """
 
 from __future__ import annotations
@@ -54,8 +76,10 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from ..integrate.driver import EVENT_PROBES
 from ..integrate.events import EventRecord
-from ..integrate.rk import RK4, DormandPrince
+from ..integrate.outcomes import CHORD_NOTE, Outcome
+from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
 
 __all__ = [
     "CompiledParams",
@@ -79,28 +103,33 @@ PARALLEL_MIN_AGENTS = 256
 
 METHOD_CODES = {"rk4": 0, "dopri5": 1}
 
-# status codes of the compiled driver
+# Status codes of the compiled driver. They are this file's own numbers (the compiled code
+# tests them, and numba's cache would not see them change in another file); _OUTCOMES maps
+# each to its outcome in formsim.integrate.outcomes, with the names of the fields the core
+# leaves in info_f[F_A], info_f[F_B] for its message.
 OK, EVENT_OBSTACLE, EVENT_AGENTS = 0, 1, 2
 FAIL_FIXED, FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_NONFINITE, FAIL_ENDED, FAIL_INIT = range(3, 9)
-STATUS_NAMES = {
-    OK: "ok",
-    EVENT_OBSTACLE: "event",
-    EVENT_AGENTS: "event",
-    FAIL_FIXED: "failed",
-    FAIL_UNDERFLOW: "failed",
-    FAIL_MAXSTEPS: "failed",
-    FAIL_NONFINITE: "failed",
-    FAIL_ENDED: "failed",
-    FAIL_INIT: "failed",
+_OUTCOMES = {
+    OK: (Outcome.OK, ()),
+    EVENT_OBSTACLE: (Outcome.EVENT_OBSTACLE, ()),
+    EVENT_AGENTS: (Outcome.EVENT_AGENTS, ()),
+    FAIL_FIXED: (Outcome.FIXED_STEP_NONFINITE, ("t0", "t1")),
+    FAIL_UNDERFLOW: (Outcome.STEP_UNDERFLOW, ("min_step", "t")),
+    FAIL_MAXSTEPS: (Outcome.MAX_STEPS, ("t",)),
+    FAIL_NONFINITE: (Outcome.STEP_NONFINITE, ("t",)),
+    FAIL_ENDED: (Outcome.ENDED_EARLY, ()),
+    FAIL_INIT: (Outcome.INITIAL_NONFINITE, ("t",)),
 }
+#: Status code -> :attr:`Solution.status` (``"ok"``, ``"event"``, ``"failed"``).
+STATUS_NAMES = {code: outcome.status for code, (outcome, _) in _OUTCOMES.items()}
 
 # slots of the integer / float info vectors filled by the core
 I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF = range(10)
 F_EVT, F_A, F_B, F_NFT = range(4)
 _NI, _NF = 10, 4
 
-_SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
-_PROBES = np.array([0.25, 0.5, 0.75])  # the driver's _EVENT_PROBES
+_SAFETY, _MIN_FACTOR, _MAX_FACTOR = SAFETY, MIN_FACTOR, MAX_FACTOR  # rk's step control
+_PROBES = np.array(EVENT_PROBES)
 _RK4_A = np.ascontiguousarray(RK4.A, dtype=np.float64)
 _RK4_B = np.ascontiguousarray(RK4.B, dtype=np.float64)
 _RK4_C = np.ascontiguousarray(RK4.C, dtype=np.float64)
@@ -112,6 +141,7 @@ _DP_P = np.ascontiguousarray(DormandPrince.P, dtype=np.float64)
 _DP_EXPONENT = -1.0 / (DormandPrince.error_order + 1)
 _DP_INIT_EXPONENT = 1.0 / (DormandPrince.order + 1)
 _EPS4 = 4 * np.finfo(float).eps
+_LAST_STEP_SLACK = LAST_STEP_SLACK  # rk.fixed_step_end's rule, applied in _run
 
 
 class CompiledParams(NamedTuple):
@@ -172,7 +202,7 @@ def params_from_scenario(scenario) -> CompiledParams:
         actuator saturation, or a kernel other than ``log-inverse-square`` and
         ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
     """
-    from ..model.potentials import LogInverse, LogInverseSquare, get_kernel
+    from ..model.potentials import KERNEL_CODES, KERNELS, get_kernel
 
     p = scenario.protocol
     if p.name != "paper":
@@ -181,12 +211,9 @@ def params_from_scenario(scenario) -> CompiledParams:
     if act is not None and act.u_max is not None:
         raise NotImplementedError("compiled backend: actuator saturation is not compiled")
     kernel = get_kernel(p.kernel)
-    if type(kernel) is LogInverseSquare:
-        code = 0
-    elif type(kernel) is LogInverse:
-        code = 1
-    else:
+    if type(kernel) is not KERNELS.get(kernel.name):  # a user kernel, or a subclass
         raise NotImplementedError(f"compiled backend: kernel {kernel!r} is not compiled")
+    code = KERNEL_CODES[kernel.name]
     n, d = int(scenario.n), int(scenario.dim)
     off = ~np.eye(n, dtype=bool)
     adj = _f64(scenario.graph.adjacency)
@@ -268,9 +295,46 @@ def params_from_scenario(scenario) -> CompiledParams:
 # right-hand side
 # ----------------------------------------------------------------------------------
 
+# The laws, one scalar function each (numpy twins in formsim.model.potentials). Every loop
+# below calls them; LLVM inlines them there, and the pair loops stay packed vector code
+# (module notes). They live in this file, not in one shared with sparse.py: numba's cache
+# would not notice an edit to another file (module notes).
+
+
+@njit(**_HOT)
+def _kernel_ds(kernel, s, h):
+    """``∂φ/∂s (s, h)`` of the kernel with code ``kernel`` (``KERNEL_CODES``), eqs. (9)-(10).
+
+    Code 0, :class:`~formsim.model.potentials.LogInverseSquare`: ``(s - h^2) / s^2``; code 1,
+    :class:`~formsim.model.potentials.LogInverse`: ``(1 - h / sqrt(s)) / (2 s)``. ``s`` is
+    the squared distance (m^2), ``h`` the desired distance (m).
+    """
+    if kernel == 0:
+        return (s - h * h) / (s * s)
+    return (1.0 - h / np.sqrt(s)) / (2.0 * s)
+
+
+@njit(**_HOT)
+def _velocity_adjust(beta, e, ee):
+    """Component ``β e_k / (1 + ||e||^2)`` of ``Ψ(e)`` (eq. 12): ``e = e_k``, ``ee = ||e||^2``."""
+    return (beta * e) / (1.0 + ee)
+
+
+@njit(**_HOT)
+def _obstacle_ds2(c, r2, big_r2, q):
+    """``2 ∂U/∂(δ^2)`` at ``q = δ^2 <= R^2`` with ``c = -2γ (R^2 - r^2)`` (eqs. 13-14).
+
+    Times ``(x_i - O)`` it is the gradient of eq. (14). For ``q <= r^2`` the same rational
+    expression continues, as :func:`~formsim.model.potentials.obstacle_potential_ds`.
+    """
+    return 2.0 * ((c * (big_r2 - q)) / math.pow(q - r2, 3.0))
+
+
 # The pair loops index with uint64: numba then emits no negative-index wraparound and
 # creates no array views, so the i loop is a plain stride-1 loop that LLVM vectorises,
-# and no reference counting is left in the right-hand side for numba to prune.
+# and no reference counting is left in the right-hand side for numba to prune. The kernel
+# is branched on outside the i loop, and each branch passes its code as a constant, so the
+# inlined _kernel_ds leaves no branch inside the vector loop.
 
 
 @njit(**_HOT)
@@ -290,8 +354,7 @@ def _pairs2(X, F, hT, awT, wst, i0, i1, n, kernel):
                 t1 = X[1, i] - xj1
                 s = t0 * t0 + t1 * t1
                 s = 1.0 if i == j else s
-                hh = hT[j, i]
-                c = awT[jw, i] * ((s - hh * hh) / (s * s))
+                c = awT[jw, i] * _kernel_ds(0, s, hT[j, i])
                 F[0, i] += c * t0
                 F[1, i] += c * t1
         else:
@@ -300,7 +363,7 @@ def _pairs2(X, F, hT, awT, wst, i0, i1, n, kernel):
                 t1 = X[1, i] - xj1
                 s = t0 * t0 + t1 * t1
                 s = 1.0 if i == j else s
-                c = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(s)) / (2.0 * s))
+                c = awT[jw, i] * _kernel_ds(1, s, hT[j, i])
                 F[0, i] += c * t0
                 F[1, i] += c * t1
 
@@ -319,8 +382,7 @@ def _pairs3(X, F, hT, awT, wst, i0, i1, n, kernel):
                 t2 = X[2, i] - xj2
                 s = t0 * t0 + t1 * t1 + t2 * t2
                 s = 1.0 if i == j else s
-                hh = hT[j, i]
-                c = awT[jw, i] * ((s - hh * hh) / (s * s))
+                c = awT[jw, i] * _kernel_ds(0, s, hT[j, i])
                 F[0, i] += c * t0
                 F[1, i] += c * t1
                 F[2, i] += c * t2
@@ -331,7 +393,7 @@ def _pairs3(X, F, hT, awT, wst, i0, i1, n, kernel):
                 t2 = X[2, i] - xj2
                 s = t0 * t0 + t1 * t1 + t2 * t2
                 s = 1.0 if i == j else s
-                c = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(s)) / (2.0 * s))
+                c = awT[jw, i] * _kernel_ds(1, s, hT[j, i])
                 F[0, i] += c * t0
                 F[1, i] += c * t1
                 F[2, i] += c * t2
@@ -353,12 +415,11 @@ def _pairs_gen(X, F, S, hT, awT, wst, i0, i1, n, d, kernel):
         if kernel == 0:
             for i in range(u0, u1):
                 si = 1.0 if i == j else S[0, i]
-                hh = hT[j, i]
-                S[0, i] = awT[jw, i] * ((si - hh * hh) / (si * si))
+                S[0, i] = awT[jw, i] * _kernel_ds(0, si, hT[j, i])
         else:
             for i in range(u0, u1):
                 si = 1.0 if i == j else S[0, i]
-                S[0, i] = awT[jw, i] * ((1.0 - hT[j, i] / np.sqrt(si)) / (2.0 * si))
+                S[0, i] = awT[jw, i] * _kernel_ds(1, si, hT[j, i])
         for k in range(d):
             xjk = X[k, j]
             for i in range(u0, u1):
@@ -444,9 +505,8 @@ def _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p):
             for k in range(d):
                 e = y[vi + k] - y[vj + k]
                 ee += e * e
-            den = 1.0 + ee
             for k in range(d):
-                Fv[i, k] += aij * ((beta * (y[vi + k] - y[vj + k])) / den)
+                Fv[i, k] += aij * _velocity_adjust(beta, y[vi + k] - y[vj + k], ee)
         # Σ_k 2 ∂U/∂q (x_i - O_k) where q <= R² (the same formula continued inside r)
         for o in range(nobs):
             qd = 0.0
@@ -454,7 +514,7 @@ def _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p):
                 t = y[xi + k] - C[o, k]
                 qd += t * t
             if not (qd > R2[o]):
-                coef = 2.0 * ((oc[o] * (R2[o] - qd)) / math.pow(qd - r2[o], 3.0))
+                coef = _obstacle_ds2(oc[o], r2[o], R2[o], qd)
                 for k in range(d):
                     Fo[i, k] += coef * (y[xi + k] - C[o, k])
         ref = p.ref_mask[i]
@@ -1301,8 +1361,8 @@ def _run(
                 break
         else:
             kfix += 1
-            t_new = min(t0 + kfix * dt, t_end)
-            if t_end - t_new < 1e-9 * dt:
+            t_new = min(t0 + kfix * dt, t_end)  # rk.fixed_step_end
+            if t_end - t_new < _LAST_STEP_SLACK * dt:
                 t_new = t_end
             hh = t_new - t
             _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, ws, nch, nf)
@@ -1511,39 +1571,20 @@ def _prepare(scenario, t_eval, method, dt):
     return code, p, t_eval, float(dt) if dt_given else 0.0, dt_given
 
 
-_CHORD_NOTE = " (located on a chord of a failed step)"
-
-
 def _message(scenario, ii, ff, max_steps: int) -> str:
     """The driver's message for the core's status (events as ``ClosedLoop.events``)."""
-    status = int(ii[I_STATUS])
-    t_evt = float(ff[F_EVT])
-    note = _CHORD_NOTE if ii[I_CHORD] else ""
-    if status == EVENT_OBSTACLE:
-        i, k = int(ii[I_EVA]), int(ii[I_EVB])
-        return (
-            f"collision at t={t_evt:.6f} s: agent {i} reached the surface of "
-            f"obstacles[{k}] (distance to centre = radius {scenario.obstacles[k].radius:g} m)"
-            + note
-        )
-    if status == EVENT_AGENTS:
-        return (
-            f"collision at t={t_evt:.6f} s: agents {int(ii[I_EVA])} and {int(ii[I_EVB])} "
-            f"came within collision_distance {scenario.collision_distance:g} m" + note
-        )
-    if status == FAIL_FIXED:
-        return f"non-finite state in the fixed step from t={ff[F_A]:.6g} to t={ff[F_B]:.6g}"
-    if status == FAIL_UNDERFLOW:
-        return f"step size fell below {ff[F_A]:.3g} s at t={ff[F_B]:.9g}"
-    if status == FAIL_MAXSTEPS:
-        return f"gave up after {max_steps} steps at t={ff[F_A]:.6g} s"
-    if status == FAIL_NONFINITE:
-        return f"non-finite state in the step from t={ff[F_A]:.9g} s"
-    if status == FAIL_ENDED:
-        return "integration ended before the last output time"
-    if status == FAIL_INIT:
-        return f"non-finite right-hand side at the initial state (t={ff[F_A]:g} s)"
-    return ""
+    outcome, slots = _OUTCOMES[int(ii[I_STATUS])]
+    fields = dict(zip(slots, (float(ff[F_A]), float(ff[F_B])), strict=False))
+    t, a, b = float(ff[F_EVT]), int(ii[I_EVA]), int(ii[I_EVB])
+    if outcome is Outcome.EVENT_OBSTACLE:
+        radius = scenario.obstacles[b].radius
+        fields = {"t": t, "agent": a, "obstacle": b, "radius": radius}
+    elif outcome is Outcome.EVENT_AGENTS:
+        fields = {"t": t, "i": a, "j": b, "distance": scenario.collision_distance}
+    message = outcome.message(max_steps=max_steps, **fields)
+    if outcome.status == "event" and ii[I_CHORD]:
+        message += CHORD_NOTE
+    return message
 
 
 def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
@@ -1559,7 +1600,8 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
     name = STATUS_NAMES[status]
     n_out = int(ii[I_NOUT])
     if int(ii[I_BAD]) >= 0:
-        name, message = "failed", message or "non-finite interpolated state"
+        name = Outcome.SAMPLE_NONFINITE.status
+        message = message or Outcome.SAMPLE_NONFINITE.message()
     return Solution(
         t_eval[:n_out].copy(),
         np.array(ys[:n_out], copy=True),
@@ -1774,7 +1816,8 @@ def solve_batch_compiled(
         name = STATUS_NAMES[int(status[b])]
         msg = _message(scenario, ii[b], ff[b], int(max_steps))
         if ii[b, I_BAD] >= 0:
-            name, msg = "failed", msg or "non-finite interpolated state"
+            name = Outcome.SAMPLE_NONFINITE.status
+            msg = msg or Outcome.SAMPLE_NONFINITE.message()
         names.append(name)
         messages.append(msg)
     return BatchSolution(

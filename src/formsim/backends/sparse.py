@@ -33,6 +33,26 @@ Nothing of size ``n x n`` is ever formed. The kernels are numba-compiled (``cach
 ``error_model="numpy"``, no ``fastmath``) and run over agents with ``prange`` from
 :data:`PARALLEL_MIN_AGENTS` agents (threads cost more than they give below that).
 
+Each law is one scalar ``@njit`` function called by the pair loops: the formation kernel's
+``∂φ/∂s`` (:func:`_kernel_ds`), the velocity adjust gain (:func:`_velocity_gain`) and the
+obstacle gradient of eq. (14) (:func:`_obstacle_ds2`). Kernel codes come from
+``KERNEL_CODES`` (:mod:`formsim.model.potentials`), the RK4 weights from
+:class:`formsim.integrate.rk.RK4`, the fixed-step grid from
+:func:`~formsim.integrate.rk.fixed_step_end`, and messages from
+:class:`formsim.integrate.outcomes.Outcome`.
+
+numba's cache
+-------------
+numba checks a cached function against its own source file only (and a closure's free
+variables): it does NOT notice an edit in ANOTHER file to a function that the cached one
+calls, whose code it holds inlined. So the compiled functions here call only compiled
+functions of this file, and the scalar laws are spelled here, not shared with
+:mod:`formsim.backends.dense` (``tests/test_compiled.py`` checks that no compiled function
+in ``backends/`` calls one from another file). Numbers from other files reach the kernels
+as closure variables (the RK4 weights), which numba does key on, or as arguments; the
+kernel codes tested in :func:`_kernel_ds` are this file's literals, pinned to
+``KERNEL_CODES`` by ``tests/test_sparse.py``.
+
 Departures from :func:`formsim.simulate`
 -----------------------------------------
 * Only fixed-step RK4. Collisions are checked at step ends (``δ <= r`` for some agent and
@@ -55,8 +75,10 @@ from numba import njit, prange
 
 from ..checks import real_array, real_scalar
 from ..errors import FormsimError
+from ..integrate.outcomes import Outcome
+from ..integrate.rk import RK4, fixed_step_count, fixed_step_end
 from ..model.obstacles import Obstacle, ObstacleField
-from ..model.potentials import KERNELS, Kernel
+from ..model.potentials import KERNEL_CODES, KERNELS, Kernel
 from ..results import EventInfo
 
 __all__ = [
@@ -72,11 +94,48 @@ __all__ = [
 
 _JIT = {"cache": True, "error_model": "numpy"}  # no fastmath: results must not drift
 
-#: Kernel names and their integer codes in the compiled right-hand side.
-KERNEL_CODES = {"log-inverse-square": 0, "log-inverse": 1}
+# KERNEL_CODES (imported above, from formsim.model.potentials) maps kernel names to the
+# integer codes the compiled right-hand side branches on.
 #: From this many agents the right-hand side runs on threads (``numba.prange``).
 PARALLEL_MIN_AGENTS = 2000
 _MAX_CELLS_ABS = 1 << 24  # cap on grid cells, whatever the obstacle count
+
+
+# ----------------------------------------------------------------------------------
+# the laws, one scalar function each (numpy twins in formsim.model.potentials)
+# ----------------------------------------------------------------------------------
+# They live in this file, not in one shared with dense.py: numba's cache would not notice
+# an edit to another file (module notes). The association of each product is this path's
+# own (it differs from dense.py's), kept so that results do not change.
+
+
+@njit(**_JIT)
+def _kernel_ds(kernel, s, h):
+    """``∂φ/∂s (s, h)`` of the kernel with code ``kernel`` (``KERNEL_CODES``), eqs. (9)-(10).
+
+    Code 0, log-inverse-square: ``(s - h^2) / s^2``; code 1, log-inverse:
+    ``(1 - h / sqrt(s)) / (2 s)``. ``s``: squared distance (m^2); ``h``: desired distance (m).
+    """
+    if kernel == 0:
+        return (s - h * h) / (s * s)
+    return (1.0 - h / math.sqrt(s)) / (2.0 * s)
+
+
+@njit(**_JIT)
+def _velocity_gain(beta_w, ee):
+    """``a_ij Ψ(e) = (β a_ij / (1 + ||e||^2)) e`` (eq. 12): the factor of ``e``, with
+    ``beta_w = β a_ij`` and ``ee = ||e||^2``."""
+    return beta_w / (1.0 + ee)
+
+
+@njit(**_JIT)
+def _obstacle_ds2(gamma, r2, big_r2, q):
+    """``2 ∂U/∂(δ^2) = -4γ (R^2 - r^2)(R^2 - δ^2) / (δ^2 - r^2)^3`` at ``q = δ^2`` (eq. 14).
+
+    Times ``(x_i - O)`` it is the gradient of eq. (14); callers apply it for ``q <= R^2``.
+    """
+    t = q - r2
+    return (-4.0 * gamma) * (big_r2 - r2) * (big_r2 - q) / (t * t * t)
 
 
 # ----------------------------------------------------------------------------------
@@ -106,6 +165,9 @@ def _make_kernels(parallel: bool):
     """
     jit = njit(parallel=parallel, **_JIT)
     cache_key = int(parallel)
+    # The RK4 weights as closure variables: numba keys its cache on their values too, so an
+    # edit to the tableau in integrate/rk.py is seen (a global read would be frozen).
+    b1, b2, b3, b4 = (float(b) for b in RK4.B)
 
     @jit
     def rhs_kernel(y, out, n, dtag, g, a2, beta, kernel, gamma, inv_cs):
@@ -145,12 +207,8 @@ def _make_kernels(parallel: bool):
                 dv2 = v2 - y[jv + 2] if d > 2 else 0.0
                 s = dx0 * dx0 + dx1 * dx1 + dx2 * dx2
                 e2 = dv0 * dv0 + dv1 * dv1 + dv2 * dv2
-                if kernel == 0:  # log-inverse-square: φ' = (s - h^2) / s^2
-                    hh = h[p] * h[p]
-                    cf = (a2 * w[p]) * ((s - hh) / (s * s))
-                else:  # log-inverse: φ' = (1 - h / sqrt(s)) / (2 s)
-                    cf = (a2 * w[p]) * ((1.0 - h[p] / math.sqrt(s)) / (2.0 * s))
-                cv = (beta * w[p]) / (1.0 + e2)
+                cf = (a2 * w[p]) * _kernel_ds(kernel, s, h[p])
+                cv = _velocity_gain(beta * w[p], e2)
                 u0 -= cf * dx0 + cv * dv0
                 u1 -= cf * dx1 + cv * dv1
                 u2 -= cf * dx2 + cv * dv2
@@ -163,9 +221,7 @@ def _make_kernels(parallel: bool):
                     o2 = x2 - centers[k, 2] if d > 2 else 0.0
                     qq = o0 * o0 + o1 * o1 + o2 * o2
                     if qq <= big_r2[k]:
-                        t = qq - r2[k]
-                        # 2 ∂U/∂(δ^2) = -4γ (R^2 - r^2)(R^2 - δ^2) / (δ^2 - r^2)^3  (eq. 14)
-                        cf = (-4.0 * gamma) * (big_r2[k] - r2[k]) * (big_r2[k] - qq) / (t * t * t)
+                        cf = _obstacle_ds2(gamma, r2[k], big_r2[k], qq)
                         u0 -= cf * o0
                         u1 -= cf * o1
                         u2 -= cf * o2
@@ -187,12 +243,10 @@ def _make_kernels(parallel: bool):
 
     @jit
     def combine(out, y, h, k1, k2, k3, k4):
-        """``out = y + h (k1/6 + k2/3 + k3/3 + k4/6)``; ``out`` may be ``y``."""
+        """``out = y + h (b1 k1 + b2 k2 + b3 k3 + b4 k4)``, ``b = RK4.B``; ``out`` may be ``y``."""
         cache_key  # noqa: B018
-        b1 = 1.0 / 6.0
-        b2 = 2.0 / 6.0
         for i in prange(y.size):
-            out[i] = y[i] + h * (((b1 * k1[i] + b2 * k2[i]) + b2 * k3[i]) + b1 * k4[i])
+            out[i] = y[i] + h * (((b1 * k1[i] + b2 * k2[i]) + b3 * k3[i]) + b4 * k4[i])
 
     return rhs_kernel, axpy, combine
 
@@ -281,8 +335,9 @@ def _kernel_code(kernel) -> int:
     if isinstance(kernel, numbers.Integral) and not isinstance(kernel, bool):
         if int(kernel) in KERNEL_CODES.values():
             return int(kernel)
+    codes = ", ".join(str(c) for c in sorted(KERNEL_CODES.values()))
     raise FormsimError(
-        "kernel", f"unknown kernel {kernel!r}; choose one of {sorted(KERNEL_CODES)} (or 0, 1)"
+        "kernel", f"unknown kernel {kernel!r}; choose one of {sorted(KERNEL_CODES)} (or {codes})"
     )
 
 
@@ -814,6 +869,11 @@ def _as_out(swarm: SparseSwarm, out) -> np.ndarray:
     return out
 
 
+# Classical RK4 builds each stage from the previous slope alone: the subdiagonal of RK4.A
+# (0.5, 0.5, 1), which tests/test_sparse.py checks is all of A.
+_RK4_STAGES = tuple(float(RK4.A[s, s - 1]) for s in range(1, 4))
+
+
 class Stepper:
     """Fixed-step RK4 for a :class:`SparseSwarm`, with its work arrays allocated once.
 
@@ -847,12 +907,13 @@ class Stepper:
         h = float(dt)
         f, args, axpy = self._f, self._args, self._axpy
         k1, k2, k3, k4, tmp = self.k1, self.k2, self.k3, self.k4, self.tmp
+        a21, a32, a43 = _RK4_STAGES
         f(y, k1, *args)
-        axpy(tmp, y, 0.5 * h, k1)
+        axpy(tmp, y, a21 * h, k1)
         f(tmp, k2, *args)
-        axpy(tmp, y, 0.5 * h, k2)
+        axpy(tmp, y, a32 * h, k2)
         f(tmp, k3, *args)
-        axpy(tmp, y, h, k3)
+        axpy(tmp, y, a43 * h, k3)
         f(tmp, k4, *args)
         self._comb(out, y, h, k1, k2, k3, k4)
         return out
@@ -940,9 +1001,7 @@ def simulate_sparse(
             f"x0[{i}]",
             f"agent {i} starts inside obstacle {k} (clearance {clear:.4g} m); move it out",
         )
-    nsteps = int(math.floor(t_final / dt + 1e-9))
-    if t_final - nsteps * dt > 1e-9 * dt:
-        nsteps += 1
+    nsteps = fixed_step_count(t_final, dt)
     n_samples = nsteps // every + 2
     ts = np.empty(n_samples)
     xs = np.empty((n_samples, swarm.n, swarm.dim))
@@ -956,32 +1015,31 @@ def simulate_sparse(
     n_out = 1
     y_new = np.empty_like(y)
     t = 0.0
-    status, message, event = "ok", "reached t_final", None
+    outcome, event = Outcome.REACHED_T_FINAL, None
+    status, message = outcome.result_status, outcome.message()
     start = _time.perf_counter()
     done = 0
     for step in range(1, nsteps + 1):
-        t_new = min(step * dt, t_final)
-        if t_final - t_new < 1e-9 * dt:
-            t_new = t_final
+        t_new = fixed_step_end(0.0, step, dt, t_final)
         st.step(y, t_new - t, out=y_new)
         code, i, k, clear = st.check(y_new)
         if code == 1:
             xb, vb = swarm.unpack(y.copy())
             event = EventInfo("nonfinite", t, (i,), None, xb, vb)
-            status = "diverged"
-            message = (
-                f"diverged in the step from t={t:.6f} s to t={t_new:.6f} s: non-finite state "
-                f"of agent {i} (a stage may have met a singularity: coincident neighbours "
-                "or an obstacle surface)"
-            )
+            outcome = Outcome.STEP_DIVERGED
+            status, message = outcome.result_status, outcome.message(t0=t, t1=t_new, agent=i)
             break
         if code == 2:
             xe, ve = swarm.unpack(y_new.copy())
             event = EventInfo("obstacle", t_new, (i,), k, xe, ve)
-            status = "collision"
-            message = (
-                f"collision at t={t_new:.6f} s (a step end): agent {i} is inside obstacle {k} "
-                f"(distance to centre {clear + swarm.radius[k]:.6g} <= radius {swarm.radius[k]:g})"
+            outcome = Outcome.STEP_END_OBSTACLE
+            status = outcome.result_status
+            message = outcome.message(
+                t=t_new,
+                agent=i,
+                obstacle=k,
+                distance=clear + swarm.radius[k],
+                radius=swarm.radius[k],
             )
             break
         y, y_new = y_new, y
