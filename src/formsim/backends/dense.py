@@ -95,12 +95,14 @@ STATUS_NAMES = {
 }
 
 # slots of the integer / float info vectors filled by the core
-I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF = range(10)
+I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF, I_SCAN = range(11)
 F_EVT, F_A, F_B, F_NFT = range(4)
-_NI, _NF = 10, 4
+_NI, _NF = 11, 4
 
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 _PROBES = np.array([0.25, 0.5, 0.75])  # the driver's _EVENT_PROBES
+# The driver's SCAN_BUDGET, repeated: numba's cache does not see edits in another file.
+_SCAN_BUDGET = 64
 _RK4_A = np.ascontiguousarray(RK4.A, dtype=np.float64)
 _RK4_B = np.ascontiguousarray(RK4.B, dtype=np.float64)
 _RK4_C = np.ascontiguousarray(RK4.C, dtype=np.float64)
@@ -925,13 +927,15 @@ def _refine(code, ta, ga, tb, gb, t1, y1, kind, t0, h, y0, f0, f1, Q, tmp, p, yc
 
 
 @njit(**_HOT)
-def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd):
+def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd, left):
     """The driver's ``_scan``: prove ``g > 0`` on ``[ta, tb]`` from the rate bound, or
     bisect (depth first, left half first) to a bracket, written to ``br``.
 
     ``ra``, ``rb`` are the rates at ``dense(ta)``, ``dense(tb)``; each node evaluates
     only its midpoint (the reference re-evaluates the ends: the same values). numpy
-    recurses; this walks the same tree on the explicit stack ``st``, ``sd``.
+    recurses; this walks the same tree on the explicit stack ``st``, ``sd``. ``left``:
+    midpoints the step's budget still allows (the driver's ``budget[0]``). Returns
+    ``(found, left, capped)``; ``capped``: a midpoint was wanted past the budget.
     """
     st[0, 0], st[0, 1], st[0, 2], st[0, 3], st[0, 4], st[0, 5] = ta, ga, ra, tb, gb, rb
     sd[0] = 0
@@ -942,6 +946,9 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
         depth = sd[sp]
         if depth > 40 or b - a <= 1e-12 * max(1.0, abs(b)):
             continue
+        if left <= 0:  # the reference's later calls all return at once: nothing more found
+            return False, left, True
+        left -= 1
         tm = 0.5 * (a + b)
         _dense(tm, kind, t0, h, y0, y1, f0, f1, Q, ym)
         rm = _rate(code, ym, p.n, p.d)
@@ -956,7 +963,7 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
         gm = _g(code, ym, p.n, p.d, p.centers, p.radius, p.collision_distance)
         if gm <= 0.0:
             br[0], br[1], br[2], br[3] = a, fa, tm, gm
-            return True
+            return True, left, False
         # right half below the left one: the left is explored first, as in the reference
         st[sp, 0], st[sp, 1], st[sp, 2], st[sp, 3], st[sp, 4], st[sp, 5] = tm, gm, rm, b, fb, r_b
         sd[sp] = depth + 1
@@ -964,7 +971,7 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
         st[sp + 1, 3], st[sp + 1, 4], st[sp + 1, 5] = tm, gm, rm
         sd[sp + 1] = depth + 1
         sp += 2
-    return False
+    return False, left, False
 
 
 @njit(**_HOT)
@@ -972,10 +979,13 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
     """The driver's ``_locate``: first crossing in ``(t0, t1]``; its state into ``ycand``.
 
     Probes at ``t0 + θ h`` (``θ = 0.25, 0.5, 0.75``) and ``t1``; between two positive
-    values the rate-bound scan. Returns ``(found, t, g(t1, y1))``; the last is the
-    driver's next ``g_prev`` when nothing is found.
+    values the rate-bound scan, ``SCAN_BUDGET`` midpoints in all. Returns ``(found, t,
+    g(t1, y1), capped)``; the third is the driver's next ``g_prev`` when nothing is
+    found, the last says the budget ran out.
     """
     h = t1 - t0
+    nb = _SCAN_BUDGET  # midpoints left to the scan in this step
+    capped = False
     ta, ga = t0, g0
     ra = _rate(code, y0, p.n, p.d)  # dense(t0) is y0 (theta = 0; accepted steps are finite)
     for q in range(4):
@@ -992,16 +1002,17 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
         if found:
             br[0], br[1], br[2], br[3] = ta, ga, tb, gb
         else:
-            found = _scan(
-                code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd
+            found, nb, out = _scan(
+                code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, br, st, sd, nb
             )
+            capped = capped or out
         if found:
             root = _refine(
                 code, br[0], br[1], br[2], br[3], t1, y1, kind, t0, h, y0, f0, f1, Q, tmp, p, ycand
             )
-            return True, root, gb
+            return True, root, gb, capped
         ta, ga, ra = tb, gb, rb
-    return False, 0.0, ga
+    return False, 0.0, ga, capped
 
 
 @njit(inline="always", **_JIT)
@@ -1123,7 +1134,8 @@ def _solve_core(
     Fills ``out`` (samples, every ``ke``-th), ``ylast`` (last finite sample), ``evy``
     (event state), ``nf`` (last finite state with a non-finite right-hand side, for
     ``ClosedLoop.diagnose``), ``info_i`` (n_out, status, nfev, nsteps, nrejected, event
-    indices, first non-finite sample or -1, chord flag, has-nf flag) and ``info_f``
+    indices, first non-finite sample or -1, chord flag, has-nf flag, steps whose event
+    scan ran out of its budget) and ``info_f``
     (event time, failure data, time of ``nf``).
     """
     m = y0.size
@@ -1226,7 +1238,7 @@ def _run(
     first_bad = _store(0, y0, out, ke, ylast, -1)
     n_out = 1
     status = OK
-    nsteps = nrej = kfix = 0
+    nsteps = nrej = kfix = ncap = 0
     fa = fb = 0.0
     rec = 0
     rec_t = 0.0
@@ -1354,9 +1366,11 @@ def _run(
             if code == 0:
                 continue
             g_prev = g_obs if code == 1 else g_agt
-            hit, th, g_end = _locate(
+            hit, th, g_end, capped = _locate(
                 code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym, p, ycand, br, st, sd
             )
+            if capped:
+                ncap += 1
             if code == 1:  # g(t, y) at the step end: the next step's g_prev
                 g_obs = g_end
             else:
@@ -1392,6 +1406,7 @@ def _run(
     info_i[I_BAD] = first_bad if status != FAIL_INIT else -1
     info_i[I_CHORD] = chord
     info_i[I_NF] = 1 if nf[0] != 0.0 else 0
+    info_i[I_SCAN] = ncap
     info_f[F_EVT] = rec_t
     info_f[F_A] = fa
     info_f[F_B] = fb
@@ -1569,6 +1584,7 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
         int(ii[I_NFEV]),
         int(ii[I_NSTEPS]),
         int(ii[I_NREJ]),
+        int(ii[I_SCAN]),
     )
 
 

@@ -11,13 +11,21 @@ from scipy.optimize import brentq
 from .events import Event, EventRecord
 from .rk import RK4, DormandPrince, StepFailed
 
-__all__ = ["METHODS", "Solution", "solve", "output_grid"]
+__all__ = ["METHODS", "SCAN_BUDGET", "Solution", "solve", "output_grid"]
 
 METHODS = {"rk4": RK4, "dopri5": DormandPrince}
 
 # Interior points of each accepted step where event functions are also checked,
 # so that an excursion that starts and ends within one step is not missed.
 _EVENT_PROBES = (0.25, 0.5, 0.75)
+
+# Midpoints the rate-bound scan may check per event and step (over the step's four
+# probe intervals). A state that grazes a threshold (g held just above 0, as a CBF that
+# holds a pair exactly on the collision distance does) needs ~ rate * h / g of them,
+# without bound; past the budget the scan gives up on that step (the probes and the
+# midpoints already checked still catch a crossing) and the step is counted in
+# ``Solution.scan_capped``.
+SCAN_BUDGET = 64
 
 
 @dataclass(frozen=True)
@@ -34,6 +42,10 @@ class Solution:
     message : str
     event : EventRecord or None
     nfev, nsteps, nrejected : int
+    scan_capped : int
+        Steps (counted once per event) whose rate-bound scan ran out of its
+        ``SCAN_BUDGET`` midpoints: between its probes such a step was not proven
+        free of a crossing. 0 when every step was proven.
     """
 
     t: np.ndarray
@@ -44,6 +56,7 @@ class Solution:
     nfev: int
     nsteps: int
     nrejected: int
+    scan_capped: int = 0
 
 
 def output_grid(t_final: float, dt: float) -> np.ndarray:
@@ -112,7 +125,10 @@ def solve(
         Step of fixed-step methods; first-step guess of adaptive ones.
     events
         Terminal events; the first crossing is located by Brent's method on the
-        step's dense output and ends the run.
+        step's dense output and ends the run. Each accepted step checks ``g`` at
+        ``t0 + (0.25, 0.5, 0.75, 1) h``; an event with a ``rate`` bound also has the
+        gaps between those probes proven crossing-free by bisection, with at most
+        ``SCAN_BUDGET`` midpoints per event and step (see ``Solution.scan_capped``).
     max_steps
         Give up (status ``"failed"``) after this many accepted steps.
     progress
@@ -147,7 +163,7 @@ def solve(
             0,
         )
     stepper = _make_stepper(method, fun, t0, y0, t_end, rtol, atol, dt, max_step, adaptive)
-    nsteps = 0
+    nsteps = scan_capped = 0
     while stepper.t < t_end:
         if nsteps >= max_steps:
             status = "failed"
@@ -177,7 +193,8 @@ def solve(
         dense = stepper.dense_output() if events or n_out < t_eval.size else None
         t_stop, y_stop = stepper.t, stepper.y
         for k, ev in enumerate(events):
-            hit = _locate(ev, dense, t_before, stepper.t, stepper.y, g_prev[k])
+            hit, capped = _locate(ev, dense, t_before, stepper.t, stepper.y, g_prev[k])
+            scan_capped += capped
             if hit is not None and (record is None or hit[0] < record.t):
                 record = EventRecord(ev.name, hit[0], hit[1], ev.describe(hit[0], hit[1]))
         if record is not None:
@@ -212,28 +229,41 @@ def solve(
         int(stepper.nfev),
         nsteps,
         int(getattr(stepper, "nrejected", 0)),
+        scan_capped,
     )
 
 
 def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
-    """First crossing of ``ev.g`` in ``(t0, t1]``, as ``(t, y)``, or ``None``."""
+    """First crossing of ``ev.g`` in ``(t0, t1]``, as ``((t, y) or None, capped)``.
+
+    ``capped``: the scan ran out of its budget, so part of the step is unproven.
+    """
     h = t1 - t0
     probes = [t0 + th * h for th in _EVENT_PROBES]
     values = [ev.g(t, dense(t)) for t in probes] + [ev.g(t1, y1)]
     times = probes + [t1]
+    budget = [SCAN_BUDGET, False]  # midpoints left, budget ran out
     ta, ga = t0, g0
     for tb, gb in zip(times, values, strict=True):
-        bracket = (ta, ga, tb, gb) if gb <= 0.0 else _scan(ev, dense, ta, ga, tb, gb, 0)
+        bracket = (ta, ga, tb, gb) if gb <= 0.0 else _scan(ev, dense, ta, ga, tb, gb, 0, budget)
         if bracket is not None:
-            return _refine(ev, dense, *bracket, t1, y1)
+            return _refine(ev, dense, *bracket, t1, y1), budget[1]
         ta, ga = tb, gb
-    return None
+    return None, budget[1]
 
 
-def _scan(ev: Event, dense, ta, ga, tb, gb, depth):
-    """Prove ``g > 0`` on ``[ta, tb]`` from its rate bound, or bisect to a crossing."""
+def _scan(ev: Event, dense, ta, ga, tb, gb, depth, budget):
+    """Prove ``g > 0`` on ``[ta, tb]`` from its rate bound, or bisect to a crossing.
+
+    Depth first, left half first; each midpoint checked takes one from ``budget[0]``,
+    and a midpoint wanted once it is spent sets ``budget[1]`` (nothing more is checked).
+    """
     if ev.rate is None or depth > 40 or tb - ta <= 1e-12 * max(1.0, abs(tb)):
         return None
+    if budget[0] <= 0:
+        budget[1] = True
+        return None
+    budget[0] -= 1
     tm = 0.5 * (ta + tb)
     ym = dense(tm)
     # 1.5: margin for the speed changing between the three points it is sampled at.
@@ -243,8 +273,8 @@ def _scan(ev: Event, dense, ta, ga, tb, gb, depth):
     gm = ev.g(tm, ym)
     if gm <= 0.0:
         return ta, ga, tm, gm
-    return _scan(ev, dense, ta, ga, tm, gm, depth + 1) or _scan(
-        ev, dense, tm, gm, tb, gb, depth + 1
+    return _scan(ev, dense, ta, ga, tm, gm, depth + 1, budget) or _scan(
+        ev, dense, tm, gm, tb, gb, depth + 1, budget
     )
 
 
