@@ -12,7 +12,7 @@ import numpy as np
 from ..model.obstacles import ObstacleField
 from ..model.potentials import get_kernel
 from .base import Protocol, SumProtocol
-from .filters import CBFFilter, Saturated
+from .filters import CBFFilter, Saturated, default_d_min
 from .linear_consensus import LinearConsensusTerm
 from .olfati_saber import OlfatiSaberTerm
 from .paper import (
@@ -77,12 +77,13 @@ def build_protocol(scenario: Scenario) -> Protocol:
         nominal = SumProtocol("olfati-saber", (_olfati_saber(scenario, paper),), paper)
     act = scenario.actuator
     if p.cbf:
-        d_min = p.option("cbf", "d_min")
-        d_min = scenario.collision_distance if d_min is None else d_min
+        margin, d_min = p.option("cbf", "margin"), p.option("cbf", "d_min")
+        if d_min is None:
+            d_min = default_d_min(scenario.collision_distance, margin)
         return CBFFilter(
             nominal,
             paper.obstacle.field,
-            margin=p.option("cbf", "margin"),
+            margin=margin,
             d_min=d_min,
             k0=p.option("cbf", "k0"),
             k1=p.option("cbf", "k1"),

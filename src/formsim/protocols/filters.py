@@ -7,7 +7,7 @@ import numpy as np
 from ..model.obstacles import ObstacleField
 from .base import Protocol
 
-__all__ = ["saturate", "Saturated", "CBFFilter"]
+__all__ = ["saturate", "Saturated", "CBFFilter", "default_d_min"]
 
 
 def saturate(u: np.ndarray, u_max: float, mode: str = "norm") -> np.ndarray:
@@ -42,6 +42,18 @@ class Saturated(Protocol):
         return self.inner.lyapunov(x, v)
 
 
+def default_d_min(collision_distance: float, margin: float) -> float:
+    """The CBF's default minimum inter-agent distance: ``collision_distance + margin``.
+
+    A barrier held at ``d_min = collision_distance`` keeps a pair exactly on the agent
+    event's threshold, where the event locator must prove ``g > 0`` for ever smaller
+    ``g`` (170x slower on a 5-agent run). ``margin``, the clearance the filter already
+    keeps from every obstacle surface, keeps pairs the same distance off their threshold.
+    0 (no collision event) keeps the pair constraints off.
+    """
+    return collision_distance + margin if collision_distance > 0 else 0.0
+
+
 class CBFFilter(Protocol):
     """A control-barrier-function safety filter around a nominal protocol.
 
@@ -57,11 +69,17 @@ class CBFFilter(Protocol):
     ``u_max``, else as one QP over all agents (qpsolvers with quadprog, an exact
     active-set method, so the closed loop stays a smooth ODE). ``‖u_i‖ <= u_max``
     is imposed as the inscribed 16-gon in 2-D, or the inscribed box in other
-    dimensions, so the result never exceeds ``u_max``.
+    dimensions (``|u_ik| <= u_max`` exactly, for ``mode="component"``).
 
-    If the QP is infeasible the filter applies the least-violating input (a QP with
-    penalised slacks) and counts it: ``infeasible`` (calls) is reported in the
-    result's metrics, never hidden.
+    If the QP is infeasible (the conditions contradict each other or the bounds),
+    the filter applies the least-violating input: the QP again with each condition
+    scaled to a unit gradient and softened by a slack ``s`` (m/s²) penalised
+    ``1e6 ‖s‖²``, the input bounds kept hard. That QP is always feasible (``u = 0``,
+    large ``s``). It counts such calls in ``infeasible``; the result's metrics report
+    them, never hidden. A condition that no input can change (coincident agents, an
+    agent at an obstacle's centre) and that fails also counts as infeasible. Whatever
+    the solver returns, the input is finally brought inside the bound polytope
+    (:meth:`within_bounds`), so the filter never returns an input outside the bounds.
 
     Parameters
     ----------
@@ -73,11 +91,18 @@ class CBFFilter(Protocol):
     margin
         Extra clearance beyond ``r`` (m).
     d_min
-        Minimum inter-agent distance (m); 0 turns the pair constraints off.
+        Minimum inter-agent distance (m); 0 turns the pair constraints off. Scenarios
+        default it to :func:`default_d_min`, ``collision_distance + margin``: a pair
+        held on the collision threshold itself would graze the agent event.
     k0, k1
         ECBF gains; ``s² + k1 s + k0`` must have real negative roots (default
         ``(s + 2)²``).
+    u_max, mode
+        Input bound (m/s²) and its kind, ``"norm"`` or ``"component"``; ``None``: none.
     """
+
+    #: Weight of the squared slacks of the least-violating QP (slacks in m/s²).
+    SLACK_PENALTY = 1e6
 
     def __init__(
         self,
@@ -97,6 +122,7 @@ class CBFFilter(Protocol):
         self.name = nominal.name + "+cbf"
         self.terms = nominal.terms
         self.infeasible = 0
+        self.unsolved = 0  # relaxed QPs quadprog failed on (the last resort was used)
         self.calls = 0
 
     def control_terms(self, x, v, t=0.0):
@@ -156,18 +182,36 @@ class CBFFilter(Protocol):
             return np.zeros((0, n * d)), np.zeros(0)
         return np.array(rows), np.array(rhs)
 
-    def _bounds(self, n, d):
-        if self.u_max is None:
-            return np.zeros((0, n * d)), np.zeros(0)
+    def _faces(self, d):
+        """Outward normals ``(f, d)`` and offset of one agent's bound polytope."""
         if self.mode == "norm" and d == 2:
             ang = 2 * np.pi * np.arange(16) / 16
             faces = np.column_stack([np.cos(ang), np.sin(ang)])
-            limit = self.u_max * np.cos(np.pi / 16)  # inscribed: vertices on the circle
-        else:
-            faces = np.vstack([np.eye(d), -np.eye(d)])
-            limit = self.u_max / (np.sqrt(d) if self.mode == "norm" else 1.0)
+            return faces, self.u_max * np.cos(np.pi / 16)  # inscribed: vertices on the circle
+        faces = np.vstack([np.eye(d), -np.eye(d)])
+        return faces, self.u_max / (np.sqrt(d) if self.mode == "norm" else 1.0)
+
+    def _bounds(self, n, d):
+        if self.u_max is None:
+            return np.zeros((0, n * d)), np.zeros(0)
+        faces, limit = self._faces(d)
         blocks = [np.kron(np.eye(n)[i : i + 1], faces) for i in range(n)]
         return np.vstack(blocks), np.full(faces.shape[0] * n, limit)
+
+    def within_bounds(self, u: np.ndarray) -> np.ndarray:
+        """``u`` ``(n, d)`` with each agent's input scaled into its bound polytope.
+
+        A no-op up to rounding for a QP solution (it already lies inside); it makes
+        the bound exact whatever the solver returned: ``‖u_i‖ <= u_max`` (or
+        ``|u_ik| <= u_max``) always holds for the result.
+        """
+        if self.u_max is None:
+            return u
+        faces, limit = self._faces(u.shape[-1])
+        if faces.shape[0] == 2 * u.shape[-1]:  # a box
+            return np.clip(u, -limit, limit)
+        reach = (u @ faces.T).max(-1, keepdims=True)  # the polytope's gauge times limit
+        return u * np.minimum(1.0, limit / np.maximum(reach, np.finfo(float).tiny))
 
     def _filter(self, x, v, u_nom):
         import qpsolvers
@@ -179,27 +223,46 @@ class CBFFilter(Protocol):
         q = u_nom.ravel()
         if (G @ q <= h).all() and (Gb @ q <= hb).all():
             return u_nom
+        # Unit gradients: the QP is then as well conditioned as the geometry allows, and
+        # a row that no input moves (coincident agents) is left out (it holds or it fails
+        # whatever u is).
+        norm = np.sqrt((G * G).sum(-1))
+        live = norm > 1e-12 * max(1.0, float(np.abs(x).max()))
+        stuck = bool((h[~live] < 0).any())
+        G, h = G[live] / norm[live, None], h[live] / norm[live]
         if G.shape[0] == 1 and Gb.shape[0] == 0:
             g = G[0]  # one half-space: the projection is the closed-form answer
-            return (q - (g @ q - h[0]) / (g @ g) * g).reshape(n, d)
-        G_all, h_all = np.vstack([G, Gb]), np.concatenate([h, hb])
-        sol = qpsolvers.solve_qp(np.eye(n * d), -q, G_all, h_all, solver="quadprog")
-        if sol is None:
-            self.infeasible += 1
+            self.infeasible += stuck
+            return (q - max(0.0, g @ q - h[0]) * g).reshape(n, d)
+        sol = q  # no row left that u can change
+        if G.shape[0] + Gb.shape[0]:
+            sol = qpsolvers.solve_qp(
+                np.eye(n * d), -q, np.vstack([G, Gb]), np.concatenate([h, hb]), solver="quadprog"
+            )
+        if sol is None or not np.isfinite(sol).all():
+            stuck = True
             sol = self._relaxed(q, G, h, Gb, hb)
-        return sol.reshape(n, d)
+        self.infeasible += stuck
+        return self.within_bounds(sol.reshape(n, d))
 
     def _relaxed(self, q, G, h, Gb, hb):
-        """Least-violating input: CBF rows softened by slacks penalised 1e6, bounds hard."""
+        """Least-violating input: unit-gradient CBF rows ``G u - s <= h`` with slacks
+        penalised ``SLACK_PENALTY ‖s‖²`` (optimal ``s >= 0`` without asking), bounds hard.
+
+        Feasible by construction; should quadprog still fail, the nominal input
+        (brought into the bounds by the caller) is the answer, as the last resort.
+        """
         import qpsolvers
 
         m, nv = G.shape[0], q.size
-        P = np.diag(np.concatenate([np.ones(nv), np.full(m, 1e6)]))
+        P = np.diag(np.concatenate([np.ones(nv), np.full(m, self.SLACK_PENALTY)]))
         qq = np.concatenate([-q, np.zeros(m)])
-        G1 = np.hstack([G, -np.eye(m)])  # G u - s <= h
-        G2 = np.hstack([np.zeros((m, nv)), -np.eye(m)])  # s >= 0
-        G3 = np.hstack([Gb, np.zeros((Gb.shape[0], m))])
+        G1 = np.hstack([G, -np.eye(m)])
+        G2 = np.hstack([Gb, np.zeros((Gb.shape[0], m))])
         sol = qpsolvers.solve_qp(
-            P, qq, np.vstack([G1, G2, G3]), np.concatenate([h, np.zeros(m), hb]), solver="quadprog"
+            P, qq, np.vstack([G1, G2]), np.concatenate([h, hb]), solver="quadprog"
         )
-        return q.copy() if sol is None else sol[:nv]
+        if sol is None or not np.isfinite(sol).all():
+            self.unsolved += 1
+            return q.copy()
+        return sol[:nv]
