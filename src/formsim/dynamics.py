@@ -13,6 +13,7 @@ import numpy as np
 from .integrate import Event
 from .model.obstacles import ObstacleField
 from .protocols.build import build_protocol
+from .protocols.paper import PaperProtocol
 from .scenario import Scenario
 
 __all__ = ["ClosedLoop"]
@@ -30,6 +31,10 @@ class ClosedLoop:
         self.n, self.d = scenario.n, scenario.dim
         self._m = self.n * self.d
         self.field = ObstacleField(scenario.obstacles, scenario.dim)
+        # Whether two agents can reach the same point. The paper's pair barrier (eq. 9)
+        # is infinite there, so an unsaturated PaperProtocol never lets them; bounded
+        # laws (Olfati-Saber's φ_α, linear consensus, saturation, the CBF's QP) can.
+        self.can_merge = self.n > 1 and not isinstance(self.protocol, PaperProtocol)
 
     def pack(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         return np.concatenate([np.ravel(x), np.ravel(v)])
@@ -71,7 +76,7 @@ class ClosedLoop:
 
             evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed))
         dmin = self.scenario.collision_distance
-        if dmin > 0 and self.n > 1:
+        if self.n > 1 and dmin > 0:
             iu = np.triu_indices(self.n, 1)
 
             def g_agents(t, y):
@@ -89,7 +94,41 @@ class ClosedLoop:
                 return 2.0 * self._max_speed(t, y)
 
             evs.append(Event("agents", g_agents, describe_agents, relative_speed))
+        elif self.can_merge:
+            # Without a collision distance, coincident agents are still a collision (at
+            # distance 0): V of eq. (17) is undefined there. No rate bound: a distance
+            # touches 0 without going below it, so only states the probes see can show
+            # it, and a scan would only graze.
+            iu = np.triu_indices(self.n, 1)
+
+            def g_coincide(t, y):
+                x = self.unpack(y)[0]
+                dx = x[iu[0]] - x[iu[1]]
+                return float((dx * dx).sum(-1).min())  # 0 exactly where V is NaN
+
+            def describe_coincide(t, y):
+                return self.coincidence_message(t, *self.agent_contact(y))
+
+            evs.append(Event("agents", g_coincide, describe_coincide))
         return evs
+
+    @staticmethod
+    def coincidence_message(t: float, i: int, j: int) -> str:
+        return f"collision at t={t:.6f} s: agents {i} and {j} coincide (distance 0)"
+
+    def first_coincidence(self, x: np.ndarray) -> tuple[int, int, int] | None:
+        """The first sample of ``x`` ``(T, n, d)`` where two agents coincide, as
+        ``(k, i, j)``, or None. Coincide: their squared distance is 0 (or underflows to
+        0), where V of eq. (17) is NaN."""
+        first = None
+        for i in range(self.n - 1):
+            dx = x[:, i + 1 :] - x[:, i : i + 1]
+            hit = np.flatnonzero(((dx * dx).sum(-1) == 0).any(axis=1))
+            if hit.size and (first is None or hit[0] < first[0]):
+                k = int(hit[0])
+                dk = dx[k]
+                first = (k, i, i + 1 + int(np.flatnonzero((dk * dk).sum(-1) == 0)[0]))
+        return first
 
     def obstacle_contact(self, y) -> tuple[int, int]:
         c = self.field.clearance(self.unpack(y)[0])

@@ -111,8 +111,22 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
     """Turn a :class:`~formsim.integrate.Solution` into a :class:`Result` with metrics."""
     tc = scenario.time
     x, v = loop.unpack(sol.y)
+    t = sol.t
+    protocol = loop.protocol
+    cbf = isinstance(protocol, CBFFilter)
+    if cbf:  # before diagnose() below evaluates the filter once more
+        during = protocol.infeasible
+        protocol.infeasible = 0
     event, status, message = None, "ok", "reached t_final"
-    if sol.status == "event":
+    merged = loop.first_coincidence(x) if loop.can_merge else None
+    if merged is not None:
+        # Agents that coincide at a stored sample the events' probes did not see (dense
+        # output between them): the same collision at distance 0, at that sample.
+        k, i, j = merged
+        event = EventInfo("agents", float(t[k]), (i, j), None, x[k].copy(), v[k].copy())
+        status, message = "collision", loop.coincidence_message(float(t[k]), i, j)
+        x, v, t = x[:k], v[:k], t[:k]
+    elif sol.status == "event":
         rec = sol.event
         xe, ve = loop.unpack(rec.y)
         if rec.name == "obstacle":
@@ -129,20 +143,22 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
         status = "diverged"
         message = f"diverged after t={t_last:.6f} s: {sol.message}; {why}"
-    protocol = loop.protocol
-    u_terms = protocol.control_terms(x, v, sol.t)
+    if sol.scan_capped:
+        message += (
+            f" (the event scan ran out of its budget in {sol.scan_capped} steps: a contact "
+            "between their probes may have been missed)"
+        )
+    u_terms = protocol.control_terms(x, v, t)
     u_nominal = sum(u_terms.values())
-    cbf = isinstance(protocol, CBFFilter)
     if cbf:
-        during = protocol.infeasible
         protocol.infeasible = 0
     filtered = cbf or isinstance(protocol, Saturated)
-    u = protocol.control(x, v, sol.t) if filtered else u_nominal
+    u = protocol.control(x, v, t) if filtered else u_nominal
     lyap = protocol.lyapunov(x, v)
     for arr in (u, u_nominal, lyap, *u_terms.values()):
         if not np.isfinite(arr).all():  # pragma: no cover - guarded by the events
             raise FloatingPointError("non-finite control in a stored sample; please report")
-    metrics = compute_metrics(scenario, sol.t, x, v, u, lyap, status, event)
+    metrics = compute_metrics(scenario, t, x, v, u, lyap, status, event)
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
@@ -152,10 +168,11 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         "nfev": sol.nfev,
         "nsteps": sol.nsteps,
         "nrejected": sol.nrejected,
+        "event_scan_capped": sol.scan_capped,
         "wall_time": wall,
     }
     return Result(
-        scenario, sol.t, x, v, u, u_terms, lyap, status, message, metrics, event, stats, u_nominal
+        scenario, t, x, v, u, u_terms, lyap, status, message, metrics, event, stats, u_nominal
     )
 
 
