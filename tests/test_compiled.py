@@ -313,6 +313,27 @@ def test_initial_nonfinite_and_max_steps():
     _assert_same_run(comp, ref)
 
 
+@pytest.mark.parametrize("method", ["rk4", "dopri5"])
+def test_grazing_event_scan_budget_is_mirrored(method):
+    # A triangle of side h = collision_distance, translating at 1 m/s: its pairs converge
+    # onto the threshold from above, so the agent event's scan runs out of its budget in
+    # many steps (43 of 400 with rk4, measured); both engines stop at the same midpoint.
+    sc = scenario_from_dict(
+        {
+            "name": "graze",
+            "time": {"t_final": 20.0, "dt": 0.05, "method": method},
+            "agents": {"positions": [[0.0, 0.0], [2.0, 0.0], [1.0, 1.8]]},
+            "graph": {"kind": "complete"},
+            "formation": {"shape": "polygon", "side": 1.5},
+            "events": {"collision_distance": 1.5},
+            "reference": {"velocity": [1.0, 0.0], "gain": 1.0},
+        }
+    )
+    comp, ref, _, _ = _pair(sc, method, 0.05, 20.0)
+    assert ref.scan_capped > 10 and comp.scan_capped == ref.scan_capped
+    _assert_same_run(comp, ref)
+
+
 # -- batch and threads --------------------------------------------------------
 
 

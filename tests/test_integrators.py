@@ -201,6 +201,38 @@ def test_event_inside_one_step_is_found_by_probes():
     assert sol.event.t == pytest.approx(0.4, abs=1e-12)
 
 
+def _grazing(dip: bool):
+    """y = t over one rk4 step of 1 s; g = (y - 0.5)² + 1e-12 grazes 0 at t = 0.5 (the
+    rate-bound scan cannot prove it positive near there), and with ``dip`` also falls
+    below 0 from t = (3 - sqrt(2.4)) / 2 on, which the probe at 0.75 sees."""
+    rates = [0]
+
+    def g(t, y):
+        return (y[0] - 0.5) ** 2 + 1e-12 - (2.0 * max(0.0, y[0] - 0.7) if dip else 0.0)
+
+    def rate(t, y):  # |dg/dt| <= 2 |t - 0.5| + 2 <= 3 on [0, 1]
+        rates[0] += 1
+        return 3.0
+
+    ev = Event("graze", g, lambda t, y: "graze", rate)
+    fun = lambda t, y: np.array([1.0])  # noqa: E731
+    return solve(fun, np.array([0.0, 1.0]), np.array([0.0]), "rk4", dt=1.0, events=[ev]), rates
+
+
+def test_grazing_scan_is_bounded_per_step_and_reported():
+    from formsim.integrate.driver import SCAN_BUDGET
+
+    sol, rates = _grazing(dip=False)
+    assert sol.status == "ok" and sol.scan_capped == 1
+    assert rates[0] == 3 * SCAN_BUDGET  # three rates per midpoint checked, no more
+
+
+def test_grazing_scan_out_of_budget_still_sees_a_probed_crossing():
+    sol, _ = _grazing(dip=True)
+    assert sol.status == "event" and sol.scan_capped == 1
+    assert sol.event.t == pytest.approx((3 - np.sqrt(2.4)) / 2, abs=1e-12)
+
+
 def test_nonfinite_fixed_step_fails_cleanly():
     # y = 2t until the right-hand side turns infinite at y = 0.95 (t = 0.475).
     def fun(t, y):

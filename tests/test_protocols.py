@@ -211,3 +211,61 @@ def test_protocol_round_trips_through_toml(tmp_path):
     back = fs.load_scenario(path)
     assert back.protocol == sc.protocol and back.actuator == sc.actuator
     assert json.dumps(back.to_dict()) == json.dumps(sc.to_dict())
+
+
+def merging_pair(method="rk4") -> dict:
+    """Two Olfati-Saber agents head-on, no collision distance: with c1_gamma = 50 the
+    γ-agent's pull beats φ_α's bounded repulsion at short range, so they merge onto it
+    and their positions become bitwise equal (t = 17.6 s on the rk4 grid)."""
+    return {
+        "name": "merging-pair",
+        "time": {"t_final": 40.0, "dt": 0.05, "method": method},
+        "agents": {
+            "positions": [[7.0, 0.0], [13.0, 0.0]],
+            "velocities": [[1.5, 0.5], [-0.5, 0.5]],
+        },
+        "graph": {"kind": "complete"},
+        "formation": {"distances": [[0, 1.0], [1.0, 0]]},
+        "protocol": {"name": "olfati-saber", "olfati-saber": {"c1_gamma": 50.0}},
+    }
+
+
+def test_olfati_saber_agents_that_merge_end_as_a_collision_at_distance_zero():
+    r = fs.simulate(scenario_from_dict(merging_pair()))
+    assert r.status == "collision" and r.event.kind == "agents" and r.event.agents == (0, 1)
+    assert "agents 0 and 1 coincide (distance 0)" in r.message
+    assert np.array_equal(r.event.x[0], r.event.x[1])
+    assert r.metrics["min_agent_distance"] == 0.0
+    assert 15.0 < r.event.t < 18.0 and r.t[-1] < r.event.t
+    for a in (r.x, r.v, r.u, r.lyapunov):
+        assert np.isfinite(a).all()
+    assert not r.metrics["claims"]["C1"]["holds"] and not r.metrics["claims"]["C2"]["holds"]
+
+
+def test_coincident_stored_sample_is_a_collision_not_an_error():
+    # A sample where the agents coincide that no event probe saw (dense output between
+    # probes): the run ends there, as the same collision; V is never NaN in a result.
+    from formsim.dynamics import ClosedLoop
+    from formsim.integrate import Solution
+    from formsim.simulate import _package
+
+    sc = scenario_from_dict(merging_pair())
+    loop = ClosedLoop(sc)
+    y = np.array([loop.pack(sc.positions, sc.velocities)] * 4)
+    y[2, :4] = [10.0, 0.5, 10.0, 0.5]  # sample 2: both agents at (10, 0.5)
+    t = np.array([0.0, 0.05, 0.1, 0.15])
+    r = _package(sc, loop, Solution(t, y, "ok", "", None, 1, 3, 0), 0.0, "numpy")
+    assert r.status == "collision" and r.event.t == 0.1 and r.event.agents == (0, 1)
+    assert r.t.tolist() == [0.0, 0.05] and np.isfinite(r.lyapunov).all()
+    assert r.message == "collision at t=0.100000 s: agents 0 and 1 coincide (distance 0)"
+
+
+def test_paper_protocol_has_no_coincidence_event():
+    # Its pair barrier is infinite at distance 0: no event (and no cost) is added.
+    from formsim.dynamics import ClosedLoop
+
+    d = merging_pair()
+    d["protocol"] = {"name": "paper"}
+    assert ClosedLoop(scenario_from_dict(d)).events() == []
+    d["actuator"] = {"u_max": 2.0}  # saturated, the barrier is finite: they can meet
+    assert [e.name for e in ClosedLoop(scenario_from_dict(d)).events()] == ["agents"]
