@@ -47,9 +47,10 @@ def default_d_min(collision_distance: float, margin: float) -> float:
 
     A barrier held at ``d_min = collision_distance`` keeps a pair exactly on the agent
     event's threshold, where the event locator must prove ``g > 0`` for ever smaller
-    ``g`` (170x slower on a 5-agent run). ``margin``, the clearance the filter already
-    keeps from every obstacle surface, keeps pairs the same distance off their threshold.
-    0 (no collision event) keeps the pair constraints off.
+    ``g`` (the 5-agent run of ``tests/test_cbf.py`` did not finish in 300 s before the
+    scan had a budget). ``margin``, the clearance the filter already keeps from every
+    obstacle surface, keeps pairs the same distance off their threshold. A
+    ``collision_distance`` of 0 (no agent event) keeps the pair constraints off.
     """
     return collision_distance + margin if collision_distance > 0 else 0.0
 
