@@ -11,13 +11,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-from formsim.potentials import UserKernel
 
 from formsim import load_scenario
 from formsim.backends import dense as C
 from formsim.dynamics import ClosedLoop
 from formsim.integrate import solve
 from formsim.integrate.driver import output_grid
+from formsim.model.potentials import UserKernel
 from formsim.scenario import scenario_from_dict
 
 

@@ -1,4 +1,4 @@
-"""The sparse large-swarm path (formsim.sparse) against the dense numpy reference."""
+"""The sparse large-swarm path (formsim.backends.sparse) against the dense numpy reference."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from formsim.obstacles import ObstacleField
-from formsim.protocols.terms import ObstacleAvoidanceTerm
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from formsim import FormsimError, Obstacle, simulate
 from formsim.backends.sparse import SparseSwarm, Stepper, rhs, rk4_step, simulate_sparse
 from formsim.dynamics import ClosedLoop
+from formsim.model.obstacles import ObstacleField
+from formsim.protocols.paper import ObstacleAvoidanceTerm
 from formsim.scenario import scenario_from_dict
 
 KERNELS = ("log-inverse-square", "log-inverse")

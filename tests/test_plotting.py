@@ -6,13 +6,13 @@ matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from formsim.animation import save_animation  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import formsim  # noqa: E402
-from formsim import plotting  # noqa: E402
+from formsim.outputs import plotting  # noqa: E402
+from formsim.outputs.animation import save_animation  # noqa: E402
 from formsim.scenario import scenario_from_dict  # noqa: E402
 
 TETRA = {
@@ -41,8 +41,8 @@ COLLISION = {
 
 
 @pytest.fixture(scope="module")
-def paper_b():
-    return formsim.simulate(formsim.load_scenario("paper-b"))
+def paper_b(paper_b_default):
+    return paper_b_default  # shared and read-only (conftest.py)
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from formsim.obstacles import Obstacle, ObstacleField
-from formsim.potentials import (
+
+from formsim.errors import FormsimError
+from formsim.model.obstacles import Obstacle, ObstacleField
+from formsim.model.potentials import (
     KERNELS,
     LogInverse,
     LogInverseSquare,
@@ -15,8 +17,6 @@ from formsim.potentials import (
     obstacle_potential_ds,
     velocity_adjust,
 )
-
-from formsim.errors import FormsimError
 from formsim.protocols import (
     FormationTerm,
     ObstacleAvoidanceTerm,

@@ -123,8 +123,7 @@ def test_cbf_keeps_every_barrier_nonnegative_where_unfiltered_collides(crossing)
 
 
 def test_cbf_one_constraint_closed_form_matches_qp():
-    from formsim.obstacles import Obstacle, ObstacleField
-
+    from formsim.model.obstacles import Obstacle, ObstacleField
     from formsim.protocols import CBFFilter
 
     class Push:

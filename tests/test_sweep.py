@@ -13,7 +13,9 @@ from itertools import product
 
 import numpy as np
 import pytest
-from formsim.sweep import (
+
+from formsim import FormsimError, load_scenario, simulate
+from formsim.studies.sweep import (
     default_block_size,
     initial_state,
     load_results,
@@ -23,8 +25,6 @@ from formsim.sweep import (
     run_sweep,
     summarize,
 )
-
-from formsim import FormsimError, load_scenario, simulate
 
 # Tiny runs (~3 ms each): paper-a over 1 s with loose tolerances; loose metric
 # tolerances so that some runs count as converged.

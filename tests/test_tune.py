@@ -11,8 +11,11 @@ import time
 
 import numpy as np
 import pytest
-from formsim.sweep import initial_state, load_results, run_sweep
-from formsim.tune import (
+
+from formsim import FormsimError, load_scenario, simulate
+from formsim.scenario import builtin_text
+from formsim.studies.sweep import initial_state, load_results, run_sweep
+from formsim.studies.tune import (
     best_record,
     evaluate,
     failure_score,
@@ -24,9 +27,6 @@ from formsim.tune import (
     trial_records,
     tune,
 )
-
-from formsim import FormsimError, load_scenario, simulate
-from formsim.scenario import builtin_text
 
 A = "protocol.a=log:0.1:30"
 BETA = "protocol.beta=log:0.1:100"
@@ -360,7 +360,7 @@ def test_journal_storage_and_no_feasible_trial_exit_1(tmp_path):
 
 
 def test_a_best_value_at_a_range_end_is_flagged(near):
-    from formsim.tune import TrialRecord, at_bounds
+    from formsim.studies.tune import TrialRecord, at_bounds
 
     prob = make_problem(near, [A, BETA, "protocol.kernel=log-inverse-square,log-inverse"])
 
@@ -420,7 +420,7 @@ def test_workers_from_a_script_without_a_main_guard(near, tmp_path):
     """Workers are fresh interpreters: a plain script (no __main__ guard) can use them."""
     script = tmp_path / "plain.py"
     script.write_text(
-        "from formsim.tune import tune\n"
+        "from formsim.studies.tune import tune\n"
         f"r = tune({str(near)!r}, [{A!r}], trials=6, workers=2, out={str(tmp_path / 't')!r},"
         " plots=False)\n"
         "print(r.n_after, sorted({x.state for x in r.records}))\n"
