@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from formsim.obstacles import Obstacle, ObstacleField
-from formsim.potentials import (
+
+from formsim.errors import FormsimError
+from formsim.model.obstacles import Obstacle, ObstacleField
+from formsim.model.potentials import (
     KERNEL_CODES,
     KERNELS,
     LogInverse,
@@ -16,8 +18,6 @@ from formsim.potentials import (
     obstacle_potential_ds,
     velocity_adjust,
 )
-
-from formsim.errors import FormsimError
 from formsim.protocols import (
     FormationTerm,
     ObstacleAvoidanceTerm,

@@ -13,7 +13,10 @@ from itertools import product
 
 import numpy as np
 import pytest
-from formsim.sweep import (
+
+from formsim import FormsimError, load_scenario, simulate
+from formsim.metrics import METRICS
+from formsim.studies.sweep import (
     METRIC_COLUMNS,
     default_block_size,
     initial_state,
@@ -24,9 +27,6 @@ from formsim.sweep import (
     run_sweep,
     summarize,
 )
-
-from formsim import FormsimError, load_scenario, simulate
-from formsim.metrics import METRICS
 
 # Tiny runs (~3 ms each): paper-a over 1 s with loose tolerances; loose metric
 # tolerances so that some runs count as converged.
