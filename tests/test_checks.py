@@ -34,9 +34,9 @@ def test_integer_minimum_names_the_field_and_the_bound():
 def test_whole_number_options_share_the_validator(tmp_path):
     """numpy integers pass and bools fail alike, in the scenario, the engine, the
     studies and the animation (each used to check by hand, and they had drifted)."""
-    from formsim.animation import save_animation
-    from formsim.sweep import plan_sweep
-    from formsim.tune import make_problem
+    from formsim.outputs.animation import save_animation
+    from formsim.studies.sweep import plan_sweep
+    from formsim.studies.tune import make_problem
 
     from formsim.scenario import scenario_from_dict
 

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from formsim.compare import COLUMNS, METRIC_COLUMNS, table_lines
-from formsim.sweep import METRIC_COLUMNS as SWEEP_COLUMNS
-from formsim.tune import OBJECTIVES, TRIAL_METRICS
+from formsim.studies.compare import COLUMNS, METRIC_COLUMNS, table_lines
+from formsim.studies.sweep import METRIC_COLUMNS as SWEEP_COLUMNS
+from formsim.studies.tune import OBJECTIVES, TRIAL_METRICS
 
 from formsim import load_scenario, simulate
 from formsim.metrics import CLAIMS, METRICS, metric_label
