@@ -35,10 +35,9 @@ def test_whole_number_options_share_the_validator(tmp_path):
     """numpy integers pass and bools fail alike, in the scenario, the engine, the
     studies and the animation (each used to check by hand, and they had drifted)."""
     from formsim.outputs.animation import save_animation
+    from formsim.scenario import scenario_from_dict
     from formsim.studies.sweep import plan_sweep
     from formsim.studies.tune import make_problem
-
-    from formsim.scenario import scenario_from_dict
 
     sc = load_scenario("paper-a", {"time.t_final": 0.2})
     data = sc.to_dict()

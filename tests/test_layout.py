@@ -10,7 +10,7 @@ import networkx as nx
 import pytest
 
 import formsim
-from formsim._moved import MOVED
+from formsim._moved import MOVED, MOVED_NAMES
 
 ROOT = Path(formsim.__file__).parent
 
@@ -146,3 +146,10 @@ def test_old_module_paths_still_import(old):
 def test_public_names_import():
     for name in formsim.__all__:
         assert getattr(formsim, name) is not None
+
+
+def test_names_that_left_a_moved_module_still_import():
+    for old, names in MOVED_NAMES.items():
+        module = importlib.import_module(old)
+        for name, home in names.items():
+            assert getattr(module, name) is getattr(importlib.import_module(home), name)

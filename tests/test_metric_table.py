@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import pytest
-from formsim.studies.compare import COLUMNS, METRIC_COLUMNS, table_lines
-from formsim.studies.sweep import METRIC_COLUMNS as SWEEP_COLUMNS
-from formsim.studies.tune import OBJECTIVES, TRIAL_METRICS
 
 from formsim import load_scenario, simulate
 from formsim.metrics import CLAIMS, METRICS, metric_label
+from formsim.studies.compare import COLUMNS, METRIC_COLUMNS, table_lines
+from formsim.studies.sweep import METRIC_COLUMNS as SWEEP_COLUMNS
+from formsim.studies.tune import OBJECTIVES, TRIAL_METRICS
 
 
 def test_the_table_lists_exactly_the_metrics_a_run_returns():

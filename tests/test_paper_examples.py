@@ -41,5 +41,5 @@ def test_paper_b_claims(paper_b_result):
     assert r.metrics["lyapunov_final"] < r.metrics["lyapunov_initial"]
     # C4 is untested (no agent meets an obstacle) and says so.
     assert claims["C4"]["tested"] is False and "untested" in claims["C4"]["note"]
-    # The printed initial velocities sum to zero (EQUATIONS.md §10).
+    # The printed initial velocities sum to zero (docs/equations.md §10).
     assert np.allclose(r.v[0].sum(axis=0), 0.0)

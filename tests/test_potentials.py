@@ -1,4 +1,4 @@
-"""Potentials, kernels and the gradient-based protocol terms (EQUATIONS.md §4-§9)."""
+"""Potentials, kernels and the gradient-based protocol terms (docs/equations.md §4-§9)."""
 
 from __future__ import annotations
 
@@ -101,7 +101,7 @@ def test_kernel_meets_definition_1(kernel, h):
 
 
 def test_log_inverse_square_closed_form():
-    # EQUATIONS.md §4: Θ/a = ln(s/h^2) + h^2/s - 1 and ∂/∂s = (s - h^2)/s^2.
+    # docs/equations.md §4: Θ/a = ln(s/h^2) + h^2/s - 1 and ∂/∂s = (s - h^2)/s^2.
     k = LogInverseSquare()
     s, h = 2.0, 4.0
     assert k.value(s, h) == pytest.approx(np.log(s / 16) + 16 / s - 1, rel=1e-15)
@@ -189,7 +189,7 @@ def test_formation_forces_sum_to_zero_only_for_all_pairs():
 
 
 def test_formation_term_closed_form_gradient():
-    # ∇_{x_i} Θ(x_ij) = 2a (s - h^2)/s^2 (x_i - x_j), EQUATIONS.md §4.
+    # ∇_{x_i} Θ(x_ij) = 2a (s - h^2)/s^2 (x_i - x_j), docs/equations.md §4.
     a = 2.5
     x = np.array([[0.0, 0.0], [3.0, 4.0]])
     h = np.array([[0.0, 4.0], [4.0, 0.0]])
@@ -279,7 +279,7 @@ def test_obstacle_force_is_minus_gradient_of_potential(d):
 
 
 def test_obstacle_gradient_closed_form():
-    # ∇U = -4γ (R^2 - r^2)(R^2 - δ^2)/(δ^2 - r^2)^3 (x - O), EQUATIONS.md §7.
+    # ∇U = -4γ (R^2 - r^2)(R^2 - δ^2)/(δ^2 - r^2)^3 (x - O), docs/equations.md §7.
     gamma, r, big_r = 4.0, 2.5, 5.5
     ob = Obstacle([26.0, 16.0], r, big_r)
     x = np.array([[26.0 + 3.0, 16.0 + 1.0]])
@@ -352,7 +352,7 @@ def test_velocity_consensus_closed_form():
 
 
 def test_lyapunov_rate_nonpositive_for_symmetric_graph():
-    # For symmetric A: dV/dt = -1/2 Σ a_ij (v_i - v_j)·Ψ(v_i - v_j) <= 0 (EQUATIONS.md §9).
+    # For symmetric A: dV/dt = -1/2 Σ a_ij (v_i - v_j)·Ψ(v_i - v_j) <= 0 (docs/equations.md §9).
     rng = np.random.default_rng(7)
     n, d, beta = 5, 2, 15.0
     a = rng.uniform(0, 1, size=(n, n))

@@ -377,9 +377,8 @@ def test_a_best_value_at_a_range_end_is_flagged(near):
 
 
 def test_figures_label_the_score_with_the_objectives_unit(near):
-    from formsim.studies.tune import TrialRecord
-
     from formsim.metrics import METRICS
+    from formsim.studies.tune import TrialRecord
     from formsim.studies.tune.figures import tuning_history, tuning_slice
 
     def rec(n, a, value, feasible=True):

@@ -14,7 +14,7 @@ import importlib.abc
 import importlib.util
 import sys
 
-__all__ = ["MOVED", "install"]
+__all__ = ["MOVED", "MOVED_NAMES", "install"]
 
 #: old module path -> new module path
 MOVED = {
@@ -35,11 +35,21 @@ MOVED = {
 }
 
 
+#: names that left a moved module: old module -> {name: module that now holds it}
+MOVED_NAMES = {
+    "formsim.plotting": {
+        "tuning_history": "formsim.studies.tune.figures",
+        "tuning_slice": "formsim.studies.tune.figures",
+    },
+}
+
+
 class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds an old path and loads it as the module now at the new path."""
 
     def __init__(self):
         self._specs: dict = {}
+        self._old: dict = {}
 
     def find_spec(self, fullname, path=None, target=None):
         if fullname not in MOVED:
@@ -49,6 +59,7 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def create_module(self, spec):
         module = importlib.import_module(MOVED[spec.name])
         self._specs[module.__name__] = module.__spec__
+        self._old[module.__name__] = spec.name
         return module
 
     def exec_module(self, module):
@@ -56,6 +67,11 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         # just set its ``__spec__`` to the alias's; give it its own back, so that its
         # relative imports inside functions still resolve from its real package.
         module.__spec__ = self._specs[module.__name__]
+        # Names that moved to another module are set on the old path's module object, so
+        # that ``from formsim.plotting import tuning_history`` still works.
+        for name, home in MOVED_NAMES.get(self._old[module.__name__], {}).items():
+            if not hasattr(module, name):
+                setattr(module, name, getattr(importlib.import_module(home), name))
 
 
 def install() -> None:

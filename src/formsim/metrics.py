@@ -70,7 +70,7 @@ METRICS: dict[str, Metric] = {
     "t_final": Metric("s", "end time", "the last sample's time, or the event's"),
 }
 
-#: The claims of Theorem 1 that ``compute_metrics(...)["claims"]`` checks (EQUATIONS.md §9).
+#: The claims of Theorem 1 that ``compute_metrics(...)["claims"]`` checks (docs/equations.md §9).
 CLAIMS = ("C1", "C2", "C3", "C4", "C5")
 
 
