@@ -161,3 +161,48 @@ class ClosedLoop:
             dist = float(np.linalg.norm(x[i] - x[j]))
             return (i, j), f"closest agents {i} and {j} are {dist:.3g} m apart"
         return (), "no agent has a non-finite input at the last finite state"
+
+    def stiffest(self, t: float, y) -> tuple[tuple[int, ...], str]:
+        """The agent with the largest input at ``(t, y)``, what is nearest it, and a sentence.
+
+        For a run whose step size collapsed (or that ran out of steps) at the finite state
+        ``(t, y)``: the largest ``||u_i||`` (eq. 1's acceleration) sets the time scale
+        the integrator had to resolve. The sentence names that agent, the obstacle whose
+        surface is nearest it and the agent nearest it, with the distances and the time,
+        e.g. ``at t=3.2e-30 s agent 1 has the largest input (||u|| = 1.2e+45 m/s^2),
+        3.55e-15 m from the surface of obstacles[2] and 0.922 m from agent 0``.
+        Agents with a non-finite input are named as by :meth:`diagnose`.
+
+        Returns
+        -------
+        agents : tuple of int
+            ``(i,)``, or ``(i, j)`` with the nearest agent ``j``.
+        sentence : str
+        """
+        x, v = self.unpack(np.asarray(y, dtype=float))
+        with np.errstate(all="ignore"):
+            u = self.protocol.control(x, v, t)
+            bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
+            if bad.size:
+                agents = tuple(int(i) for i in bad)
+                return agents, f"non-finite input for agent(s) {list(agents)} at t={t:.6g} s"
+            mag = _norms(u)
+            i = int(np.argmax(mag))
+            words = [f"at t={t:.6g} s agent {i} has the largest input (||u|| = {mag[i]:.3g} m/s^2)"]
+            if len(self.field):
+                c = self.field.clearance(x)[i]
+                k = int(np.argmin(c))
+                words.append(f"{c[k]:.3g} m from the surface of obstacles[{k}]")
+            agents: tuple[int, ...] = (i,)
+            if self.n > 1:
+                dist = _norms(x - x[i])
+                dist[i] = np.inf
+                j = int(np.argmin(dist))
+                words.append(f"{dist[j]:.3g} m from agent {j}")
+                agents = (i, j)
+        return agents, words[0] + (", " + " and ".join(words[1:]) if len(words) > 1 else "")
+
+
+def _norms(a: np.ndarray) -> np.ndarray:
+    """``||a_i||`` over the last axis, without overflow in the squares (``hypot``)."""
+    return np.hypot.reduce(a, axis=-1) if a.shape[-1] > 1 else np.abs(a[..., 0])

@@ -10,9 +10,17 @@ from scipy.optimize import brentq
 
 from .events import Event, EventRecord
 from .outcomes import CHORD_NOTE, Outcome
-from .rk import RK4, DormandPrince, StepFailed, fixed_step_count
+from .rk import RK4, DormandPrince, StepFailed, fixed_step_count, step_floor
 
-__all__ = ["METHODS", "EVENT_PROBES", "SCAN_BUDGET", "Solution", "solve", "output_grid"]
+__all__ = [
+    "METHODS",
+    "EVENT_PROBES",
+    "SCAN_BUDGET",
+    "STALL_WINDOW",
+    "Solution",
+    "solve",
+    "output_grid",
+]
 
 METHODS = {"rk4": RK4, "dopri5": DormandPrince}
 
@@ -27,6 +35,15 @@ EVENT_PROBES = (0.25, 0.5, 0.75)
 # midpoints already checked still catch a crossing) and the step is counted in
 # ``Solution.scan_capped``.
 SCAN_BUDGET = 64
+
+#: Accepted steps per window of the stall check of adaptive runs. At the end of every
+#: window the pace ``(t - t_window_start) / STALL_WINDOW`` is projected: if the steps
+#: that ``max_steps`` leaves could not reach the end at that pace, the run ends now
+#: (:attr:`Outcome.STEP_STALLED <formsim.integrate.outcomes.Outcome.STEP_STALLED>`)
+#: instead of grinding on to ``max_steps``. Usual runs take a few thousand steps in all;
+#: a window of 10,000 steps costs the numpy driver about 10 s, the compiled loop well
+#: under one.
+STALL_WINDOW = 10_000
 
 
 @dataclass(frozen=True)
@@ -47,6 +64,10 @@ class Solution:
         Steps (counted once per event) whose rate-bound scan ran out of its
         ``SCAN_BUDGET`` midpoints: between its probes such a step was not proven
         free of a crossing. 0 when every step was proven.
+    failure : (float, ndarray of shape (m,)) or None
+        ``(t, y)`` where the integration gave up on a finite state (step-size collapse:
+        ``STEP_UNDERFLOW`` or ``STEP_STALLED``; ``MAX_STEPS``; a scipy solver that raised),
+        for the diagnosis (:meth:`formsim.dynamics.ClosedLoop.stiffest`); None otherwise.
     """
 
     t: np.ndarray
@@ -58,6 +79,7 @@ class Solution:
     nsteps: int
     nrejected: int
     scan_capped: int = 0
+    failure: tuple[float, np.ndarray] | None = None
 
 
 def output_grid(t_final: float, dt: float) -> np.ndarray:
@@ -130,7 +152,10 @@ def solve(
         gaps between those probes proven crossing-free by bisection, with at most
         ``SCAN_BUDGET`` midpoints per event and step (see ``Solution.scan_capped``).
     max_steps
-        Give up (status ``"failed"``) after this many accepted steps.
+        Give up (status ``"failed"``) after this many accepted steps; an adaptive run
+        also gives up early when its step size collapses: a trial step below
+        :func:`~formsim.integrate.rk.step_floor`, or a window of ``STALL_WINDOW``
+        accepted steps whose pace cannot reach the end within ``max_steps``.
     progress
         Called with the current time after every accepted step.
 
@@ -141,6 +166,18 @@ def solve(
         A step that produces a non-finite state ends the run with status
         ``"failed"``; no non-finite value is ever stored.
     """
+    # Near the float range the right-hand side and the event functions overflow: that is
+    # a run's outcome (a failed or collapsed step, worded below), not a warning.
+    with np.errstate(all="ignore"):
+        return _solve(
+            fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step, progress
+        )
+
+
+def _solve(
+    fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step, progress
+):
+    """The body of :func:`solve`."""
     t_eval = np.asarray(t_eval, dtype=float)
     y0 = np.asarray(y0, dtype=float)
     t0, t_end = float(t_eval[0]), float(t_eval[-1])
@@ -164,12 +201,28 @@ def solve(
             0,
         )
     stepper = _make_stepper(method, fun, t0, y0, t_end, rtol, atol, dt, max_step, adaptive)
+    scipy_stepper = method.startswith("scipy:")
+    is_adaptive = getattr(stepper, "adaptive", True)  # scipy's solvers all are
     nsteps = scan_capped = 0
+    t_window = t0
+    failure = None
     while stepper.t < t_end:
         if nsteps >= max_steps:
             outcome = Outcome.MAX_STEPS
             status, message = outcome.status, outcome.message(max_steps=max_steps, t=stepper.t)
+            failure = (stepper.t, stepper.y.copy())
             break
+        if is_adaptive and nsteps and nsteps % STALL_WINDOW == 0:
+            pace = (stepper.t - t_window) / STALL_WINDOW
+            if t_end - stepper.t > pace * (max_steps - nsteps):
+                outcome = Outcome.STEP_STALLED
+                status = outcome.status
+                message = outcome.message(
+                    t0=t_window, t1=stepper.t, min_step=pace, max_steps=max_steps
+                )
+                failure = (stepper.t, stepper.y.copy())
+                break
+            t_window = stepper.t
         t_before = stepper.t
         try:
             with np.errstate(all="ignore"):
@@ -181,12 +234,33 @@ def solve(
                 record = _event_on_chord(events, t_before, stepper.y, exc.states)
                 if record is not None:
                     status, message = "event", record.message
+            elif exc.collapse:  # at the finite state (t, y) the step began from
+                failure = (stepper.t, np.array(stepper.y, copy=True))
+            break
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            # A scipy solver's own arithmetic gave up (Radau's LU of a non-finite
+            # Jacobian raises ValueError): the run ends as failed, with scipy's words.
+            if not scipy_stepper:
+                raise
+            outcome = Outcome.SCIPY_FAILED
+            reason = f"{type(exc).__name__}: {exc}"
+            status, message = outcome.status, outcome.message(t=t_before, reason=reason)
+            failure = (t_before, np.array(stepper.y, copy=True))
             break
         nsteps += 1
         if msg is not None or getattr(stepper, "status", "running") == "failed":
             outcome = Outcome.SCIPY_FAILED
             status, message = outcome.status, outcome.message(t=t_before, reason=msg)
             break
+        if scipy_stepper and stepper.t < t_end:
+            # scipy's solvers stop only below 10 spacing(t): apply rk's floor (which the
+            # formsim steppers check before every trial step) to the step scipy took.
+            floor = step_floor(t_before, t_end)
+            if stepper.t - t_before < floor:
+                outcome = Outcome.STEP_UNDERFLOW
+                status, message = outcome.status, outcome.message(min_step=floor, t=t_before)
+                failure = (stepper.t, np.array(stepper.y, copy=True))
+                break
         if not np.isfinite(stepper.y).all():
             outcome = Outcome.STEP_NONFINITE
             status, message = outcome.status, outcome.message(t=t_before)
@@ -232,6 +306,7 @@ def solve(
         nsteps,
         int(getattr(stepper, "nrejected", 0)),
         scan_capped,
+        failure if status == "failed" else None,
     )
 
 

@@ -30,8 +30,19 @@ class Outcome(enum.Enum):
     """One way a run ends: ``(status, template)``; :meth:`message` fills the template.
 
     The template's fields, by outcome: ``t`` (s) for a time; ``t0``, ``t1`` for a step's
-    ends; ``agent``, ``obstacle``, ``i``, ``j`` for indices; ``radius``, ``distance`` (m);
-    ``min_step`` (s); ``max_steps``; ``reason`` (scipy's words).
+    (or a stretch of steps') ends; ``agent``, ``obstacle``, ``i``, ``j`` for indices;
+    ``radius``, ``distance`` (m); ``min_step`` (s) for a step size; ``max_steps``;
+    ``reason`` for words (scipy's, or the quantity that is not finite).
+
+    Step-size collapse ends an adaptive run (:func:`formsim.integrate.solve` and the
+    compiled twin) in one of two ways. :data:`STEP_UNDERFLOW`: a trial step below ten
+    float spacings of the run's largest time, ``10 spacing(max(|t|, |t_end|))``: scipy's
+    rule ("required step size is less than spacing between numbers"), measured at the
+    end time so that it does not depend on where the time axis starts (near ``t = 0``
+    scipy's floor is near 0 too, and a run can creep at steps of 1e-33 s).
+    :data:`STEP_STALLED`: over a window of ``STALL_WINDOW`` accepted steps
+    (:mod:`formsim.integrate.driver`), the pace would need more steps to reach the end
+    than ``max_steps`` leaves.
     """
 
     # -- every solver (Solution.status, Solution.message) -------------------------
@@ -52,11 +63,18 @@ class Outcome(enum.Enum):
     )
     STEP_UNDERFLOW = ("failed", "step size fell below {min_step:.3g} s at t={t:.9g}")
     MAX_STEPS = ("failed", "gave up after {max_steps} steps at t={t:.6g} s")
+    STEP_STALLED = (
+        "failed",
+        "step size collapsed: from t={t0:.9g} s to t={t1:.9g} s the steps averaged "
+        "{min_step:.3g} s, a pace that cannot reach the end within max_steps = {max_steps}",
+    )
     STEP_NONFINITE = ("failed", "non-finite state in the step from t={t:.9g} s")
     ENDED_EARLY = ("failed", "integration ended before the last output time")
     INITIAL_NONFINITE = ("failed", "non-finite right-hand side at the initial state (t={t:g} s)")
     SAMPLE_NONFINITE = ("failed", "non-finite interpolated state")
     SCIPY_FAILED = ("failed", "scipy solver failed at t={t:.9g} s: {reason}")
+    # -- formsim.simulate, packaging the stored samples ---------------------------
+    QUANTITY_OVERFLOW = ("failed", "{reason} is not finite (overflow) at the sample t={t:.6g} s")
     # -- the sparse path (fixed-step RK4, contacts checked at step ends) ---------
     REACHED_T_FINAL = ("ok", "reached t_final")
     STEP_END_OBSTACLE = (

@@ -23,6 +23,7 @@ __all__ = [
     "LAST_STEP_SLACK",
     "fixed_step_end",
     "fixed_step_count",
+    "step_floor",
 ]
 
 SAFETY, MIN_FACTOR, MAX_FACTOR = 0.9, 0.2, 10.0
@@ -46,6 +47,21 @@ def fixed_step_end(t0: float, k: int, dt: float, t_bound: float) -> float:
     return t_new
 
 
+def step_floor(t: float, t_bound: float) -> float:
+    """The smallest trial step an adaptive stepper takes at ``t`` before it gives up (s).
+
+    ``10 spacing(max(|t|, |t_bound|))``: scipy's "required step size is less than spacing
+    between numbers", measured at the run's largest time instead of at ``t``, so the
+    floor does not depend on where the time axis starts. A step below it cannot move
+    ``t`` by a representable amount once ``t`` nears the end, and near ``t = 0`` scipy's
+    own floor (``10 spacing(t)``) lets a run creep on at steps of 1e-33 s (an agent
+    started 1e-15 of a radius off an obstacle's surface does). The compiled backend
+    applies the same rule.
+    """
+    tm = max(abs(t), abs(t_bound))
+    return float(10 * (np.nextafter(tm, np.inf) - tm))
+
+
 def fixed_step_count(span: float, dt: float) -> int:
     """Number of fixed steps of size ``dt`` that cover ``span``: the last one may be short,
     but not shorter than ``LAST_STEP_SLACK * dt`` (it is dropped then)."""
@@ -58,15 +74,17 @@ def fixed_step_count(span: float, dt: float) -> int:
 class StepFailed(RuntimeError):
     """The stepper cannot continue (step size underflow or a non-finite fixed step).
 
-    For a failed fixed step, ``states`` lists the finite ``(t, y)`` the step passed
+    ``collapse`` is True for a step-size collapse (the state has not changed). For a
+    failed fixed step, ``states`` lists the finite ``(t, y)`` the step passed
     through (its stage states in time order, then its end state if finite), so the
     driver can still check events on the step: a stage that lands exactly on a
     singularity (an obstacle surface, say) is a contact, not a divergence.
     """
 
-    def __init__(self, message: str, states=()):
+    def __init__(self, message: str, states=(), *, collapse: bool = False):
         super().__init__(message)
         self.states = list(states)
+        self.collapse = collapse
 
 
 def _rms(x: np.ndarray) -> float:
@@ -168,13 +186,17 @@ class RungeKutta:
 
     def _step_adaptive(self) -> None:
         t, y = self.t, self.y
+        # Snap to the bound within ten float spacings of t (as scipy does) ...
         min_step = 10 * np.abs(np.nextafter(t, np.inf) - t)
+        # ... but fail below ten spacings of the run's largest time (step_floor).
+        floor = step_floor(t, self.t_bound)
         h = min(self.h, self.max_step)
         rejected = False
         exponent = -1.0 / (self.error_order + 1)
         while True:
-            if h < min_step:
-                raise StepFailed(Outcome.STEP_UNDERFLOW.message(min_step=min_step, t=t))
+            if h < floor:
+                message = Outcome.STEP_UNDERFLOW.message(min_step=floor, t=t)
+                raise StepFailed(message, collapse=True)
             t_new = t + h
             if t_new > self.t_bound or self.t_bound - t_new < min_step:
                 t_new = self.t_bound
