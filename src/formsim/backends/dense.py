@@ -61,14 +61,26 @@ checks that no compiled function in ``backends/`` calls one from another file). 
 read by the kernels are frozen into the cache in the same way, so the status codes and
 the kernel codes tested in :func:`_kernel_ds` are this file's own literals (a test pins
 the latter to ``KERNEL_CODES``). The Runge-Kutta tableau, its step-size control constants and
-``LAST_STEP_SLACK`` are read from :mod:`formsim.integrate.rk`, the event probes and the
-scan budget from :mod:`formsim.integrate.driver`: after editing those, delete this module's cache
-(``backends/__pycache__/dense.*.nbi`` and ``.nbc``).
+``LAST_STEP_SLACK`` are read from :mod:`formsim.integrate.rk`, the event probes, the
+scan budget and the stall window from :mod:`formsim.integrate.driver`: after editing those,
+delete this module's cache (``backends/__pycache__/dense.*.nbi`` and ``.nbc``).
+
+Step-size collapse and Ctrl-C
+-----------------------------
+The loop applies the driver's step floor (:func:`formsim.integrate.rk.step_floor`, spelled
+here) and its stall check (``STALL_WINDOW``), and leaves the state it gave up at in
+``evy`` for :meth:`formsim.dynamics.ClosedLoop.stiffest`. The entry kernels release the GIL
+(``nogil``) and run in a worker thread while the main thread waits with a timeout; on
+Ctrl-C the main thread sets a flag in a shared float64 vector that the loop reads once per
+step, and re-raises KeyboardInterrupt when the loop has returned (:func:`_call_interruptibly`).
+The same vector carries the simulated time, for progress.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -76,7 +88,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from ..integrate.driver import EVENT_PROBES, SCAN_BUDGET
+from ..integrate.driver import EVENT_PROBES, SCAN_BUDGET, STALL_WINDOW
 from ..integrate.events import EventRecord
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
@@ -108,7 +120,11 @@ METHOD_CODES = {"rk4": 0, "dopri5": 1}
 # each to its outcome in formsim.integrate.outcomes, with the names of the fields the core
 # leaves in info_f[F_A], info_f[F_B] for its message.
 OK, EVENT_OBSTACLE, EVENT_AGENTS = 0, 1, 2
-FAIL_FIXED, FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_NONFINITE, FAIL_ENDED, FAIL_INIT = range(3, 9)
+FAIL_FIXED, FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_NONFINITE, FAIL_ENDED = range(3, 8)
+FAIL_STALLED, FAIL_INIT = 8, 9
+# Not a way a run ends: the loop stopped on the interrupt flag (``ctl[0]``), and the
+# Python entry points raise KeyboardInterrupt (see _call_interruptibly).
+INTERRUPTED = 10
 _OUTCOMES = {
     OK: (Outcome.OK, ()),
     EVENT_OBSTACLE: (Outcome.EVENT_OBSTACLE, ()),
@@ -118,19 +134,24 @@ _OUTCOMES = {
     FAIL_MAXSTEPS: (Outcome.MAX_STEPS, ("t",)),
     FAIL_NONFINITE: (Outcome.STEP_NONFINITE, ("t",)),
     FAIL_ENDED: (Outcome.ENDED_EARLY, ()),
+    FAIL_STALLED: (Outcome.STEP_STALLED, ("t0", "t1", "min_step")),
     FAIL_INIT: (Outcome.INITIAL_NONFINITE, ("t",)),
 }
 #: Status code -> :attr:`Solution.status` (``"ok"``, ``"event"``, ``"failed"``).
 STATUS_NAMES = {code: outcome.status for code, (outcome, _) in _OUTCOMES.items()}
+# Failures at a finite state the loop leaves in ``evy`` (time in info_f[F_EVT]), for
+# ClosedLoop.stiffest: the driver's Solution.failure.
+_AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED)
 
 # slots of the integer / float info vectors filled by the core
 I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF, I_SCAN = range(11)
-F_EVT, F_A, F_B, F_NFT = range(4)
-_NI, _NF = 11, 4
+F_EVT, F_A, F_B, F_NFT, F_C = range(5)
+_NI, _NF = 11, 5
 
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = SAFETY, MIN_FACTOR, MAX_FACTOR  # rk's step control
 _PROBES = np.array(EVENT_PROBES)
 _SCAN_BUDGET = SCAN_BUDGET  # the driver's rate-scan budget per event and step
+_STALL_WINDOW = STALL_WINDOW  # the driver's stall check: accepted steps per window
 _RK4_A = np.ascontiguousarray(RK4.A, dtype=np.float64)
 _RK4_B = np.ascontiguousarray(RK4.B, dtype=np.float64)
 _RK4_C = np.ascontiguousarray(RK4.C, dtype=np.float64)
@@ -1187,6 +1208,8 @@ def _solve_core(
     nf,
     info_i,
     info_f,
+    ctl,
+    slot,
 ):
     """:func:`formsim.integrate.solve` of ``ClosedLoop`` with its events, compiled.
 
@@ -1195,7 +1218,10 @@ def _solve_core(
     ``ClosedLoop.diagnose``), ``info_i`` (n_out, status, nfev, nsteps, nrejected, event
     indices, first non-finite sample or -1, chord flag, has-nf flag, steps whose event
     scan ran out of its budget) and ``info_f``
-    (event time, failure data, time of ``nf``).
+    (event time or the time of a failure at a finite state, failure data, time of
+    ``nf``). ``ctl`` is shared with the caller's thread: the loop stops (status
+    ``INTERRUPTED``) once ``ctl[0]`` is not 0, and writes its time to ``ctl[1 + slot]``
+    at every step.
     """
     m = y0.size
     n, d = p.n, p.d
@@ -1244,6 +1270,8 @@ def _solve_core(
         nf,
         info_i,
         info_f,
+        ctl,
+        slot,
         ws,
         mats,
         vecs,
@@ -1271,6 +1299,8 @@ def _run(
     nf,
     info_i,
     info_f,
+    ctl,
+    slot,
     ws,
     mats,
     vecs,
@@ -1298,7 +1328,7 @@ def _run(
     n_out = 1
     status = OK
     nsteps = nrej = kfix = ncap = 0
-    fa = fb = 0.0
+    fa = fb = fc = 0.0
     rec = 0
     rec_t = 0.0
     chord = 0
@@ -1325,20 +1355,36 @@ def _run(
                 t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp, stk, stf
             )
             nfev += 1
+    t_window = t0
+    ctl[1 + slot] = t
     while t < t_end:
+        if ctl[0] != 0.0:  # the caller's thread was interrupted
+            status = INTERRUPTED
+            break
         if nsteps >= max_steps:
             status = FAIL_MAXSTEPS
             fa = t
             break
+        if adaptive and nsteps > 0 and nsteps % _STALL_WINDOW == 0:  # the driver's stall check
+            pace = (t - t_window) / _STALL_WINDOW
+            if t_end - t > pace * (max_steps - nsteps):
+                status = FAIL_STALLED
+                fa = t_window
+                fb = t
+                fc = pace
+                break
+            t_window = t
         t_before = t
         if adaptive:
-            min_step = 10 * abs(np.nextafter(t, np.inf) - t)
+            min_step = 10 * abs(np.nextafter(t, np.inf) - t)  # snap to t_end within it
+            tm = max(abs(t), abs(t_end))
+            floor = 10 * (np.nextafter(tm, np.inf) - tm)  # rk.step_floor
             hh = min(h_next, max_step)
             rejected = False
             failed = False
             t_new = t
             while True:
-                if hh < min_step:
+                if hh < floor:
                     failed = True
                     break
                 t_new = t + hh
@@ -1367,7 +1413,7 @@ def _run(
                 nrej += 1
             if failed:
                 status = FAIL_UNDERFLOW
-                fa = min_step
+                fa = floor
                 fb = t
                 break
         else:
@@ -1415,6 +1461,7 @@ def _run(
         h_last = hh
         t = t_new
         nsteps += 1
+        ctl[1 + slot] = t
         if not _all_finite(y):  # the steppers never accept one; kept as in the driver
             status = FAIL_NONFINITE
             fa = t_before
@@ -1454,6 +1501,9 @@ def _run(
     eva = evb = -1
     if rec:
         eva, evb = _contact(rec, evy, n, d, p.centers, p.radius)
+    elif status == FAIL_UNDERFLOW or status == FAIL_MAXSTEPS or status == FAIL_STALLED:
+        _copy(evy, y)  # the finite state it gave up at (_AT_STATE), for the diagnosis
+        rec_t = t
     # the driver truncates at the first non-finite sample (not on its early return)
     info_i[I_NOUT] = n_out if (first_bad < 0 or status == FAIL_INIT) else first_bad
     info_i[I_STATUS] = status
@@ -1470,9 +1520,10 @@ def _run(
     info_f[F_A] = fa
     info_f[F_B] = fb
     info_f[F_NFT] = nf[1]
+    info_f[F_C] = fc
 
 
-@njit(**_JIT)
+@njit(nogil=True, **_JIT)
 def _solve_one(
     method,
     t_eval,
@@ -1492,8 +1543,14 @@ def _solve_one(
     nf,
     info_i,
     info_f,
+    ctl,
+    slot,
 ):
-    """One run; ``nch`` None: serial right-hand side, an int: threaded over agents."""
+    """One run; ``nch`` None: serial right-hand side, an int: threaded over agents.
+
+    Releases the GIL (``nogil``) so that the caller's main thread can wait for it with a
+    timeout and still take Ctrl-C (:func:`_call_interruptibly`).
+    """
     _solve_core(
         method,
         t_eval,
@@ -1513,10 +1570,12 @@ def _solve_one(
         nf,
         info_i,
         info_f,
+        ctl,
+        slot,
     )
 
 
-@njit(parallel=True, **_JIT)
+@njit(parallel=True, nogil=True, **_JIT)
 def _solve_batch(
     method,
     t_eval,
@@ -1535,8 +1594,10 @@ def _solve_batch(
     nf,
     info_i,
     info_f,
+    ctl,
 ):
-    """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`."""
+    """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`;
+    run ``b`` writes its time to ``ctl[1 + b]``."""
     for b in prange(Y0.shape[0]):
         _solve_one(
             method,
@@ -1557,6 +1618,8 @@ def _solve_batch(
             nf[b],
             info_i[b],
             info_f[b],
+            ctl,
+            b,
         )
 
 
@@ -1588,7 +1651,7 @@ def _prepare(scenario, t_eval, method, dt):
 def _message(scenario, ii, ff, max_steps: int) -> str:
     """The driver's message for the core's status (events as ``ClosedLoop.events``)."""
     outcome, slots = _OUTCOMES[int(ii[I_STATUS])]
-    fields = dict(zip(slots, (float(ff[F_A]), float(ff[F_B])), strict=False))
+    fields = {name: float(ff[k]) for name, k in zip(slots, (F_A, F_B, F_C), strict=False)}
     t, a, b = float(ff[F_EVT]), int(ii[I_EVA]), int(ii[I_EVB])
     if outcome is Outcome.EVENT_OBSTACLE:
         radius = scenario.obstacles[b].radius
@@ -1616,6 +1679,9 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
     if int(ii[I_BAD]) >= 0:
         name = Outcome.SAMPLE_NONFINITE.status
         message = message or Outcome.SAMPLE_NONFINITE.message()
+    failure = None
+    if status in _AT_STATE and name == "failed":
+        failure = (float(ff[F_EVT]), np.array(evy, copy=True))
     return Solution(
         t_eval[:n_out].copy(),
         np.array(ys[:n_out], copy=True),
@@ -1626,7 +1692,66 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
         int(ii[I_NSTEPS]),
         int(ii[I_NREJ]),
         int(ii[I_SCAN]),
+        failure,
     )
+
+
+#: Seconds the main thread waits for the compiled loop per poll (between polls it takes
+#: Ctrl-C and reports progress).
+_POLL = 0.05
+#: Seconds after the start before progress is first reported (a short run reports only
+#: its end, from the caller).
+_PROGRESS_DELAY = 1.0
+#: Seconds to wait, after Ctrl-C, for the loop to see the flag (once per step) and return.
+_INTERRUPT_WAIT = 0.5
+
+
+def _call_interruptibly(kernel, args, ctl, progress=None):
+    """``kernel(*args)`` in a worker thread while the main thread waits, so that Ctrl-C
+    stops a compiled run: raises KeyboardInterrupt within about a step of the signal.
+
+    ``ctl`` (float64, ``(1 + runs,)``) is the kernel's control vector: on Ctrl-C the main
+    thread sets ``ctl[0] = 1``, the loop sees it at its next step and returns (status
+    ``INTERRUPTED``), and KeyboardInterrupt is re-raised here. ``ctl[1:]`` hold the runs'
+    simulated times: from ``_PROGRESS_DELAY`` s on, ``progress(min(ctl[1:]))`` is called
+    from the waiting loop whenever it has advanced. Off the main thread (where Python
+    delivers no signals) the kernel runs in the calling thread.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        kernel(*args)
+        return
+    box = []
+
+    def work():
+        try:
+            kernel(*args)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            box.append(exc)
+
+    worker = threading.Thread(target=work, name="formsim-compiled", daemon=True)
+    start = time.perf_counter()
+    shown = -np.inf
+    try:
+        worker.start()
+        worker.join(_POLL)
+        while worker.is_alive():
+            if progress is not None and time.perf_counter() - start >= _PROGRESS_DELAY:
+                now = float(ctl[1:].min())
+                if now > shown:
+                    progress(now)
+                    shown = now
+            worker.join(_POLL)
+    except KeyboardInterrupt:
+        ctl[0] = 1.0
+        worker.join(_INTERRUPT_WAIT)
+        raise
+    if box:
+        raise box[0]
+
+
+def _raise_if_interrupted(status) -> None:
+    if np.any(np.asarray(status) == INTERRUPTED):  # pragma: no cover - only with ctl[0] set
+        raise KeyboardInterrupt("compiled run interrupted")
 
 
 def solve_compiled(
@@ -1642,6 +1767,7 @@ def solve_compiled(
     max_step: float = np.inf,
     parallel: bool | None = None,
     loop=None,
+    progress=None,
 ):
     """Compiled ``solve(ClosedLoop(scenario), t_eval, y0, method, ..., events=loop.events())``.
 
@@ -1650,6 +1776,9 @@ def solve_compiled(
     evaluates the right-hand side with threads; the result is the same bit for bit.
     With ``loop`` (a ``ClosedLoop``), ``loop.last_nonfinite`` is set as the numpy run
     would have set it, so that ``loop.diagnose`` words a failure the same way.
+    Ctrl-C stops the run within about one step (KeyboardInterrupt, see
+    :func:`_call_interruptibly`), and ``progress(t)`` is called while it runs, from a
+    second on.
 
     Raises
     ------
@@ -1670,26 +1799,11 @@ def solve_compiled(
     out = np.empty((t_eval.size, m))
     ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
     ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
-    _solve_one(
-        code,
-        t_eval,
-        y0,
-        float(rtol),
-        float(atol),
-        dtv,
-        dt_given,
-        float(max_step),
-        int(max_steps),
-        p,
-        nch,
-        out,
-        1,
-        ylast,
-        evy,
-        nf,
-        ii,
-        ff,
-    )
+    ctl = np.zeros(2)
+    args = (code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
+    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0)
+    _call_interruptibly(_solve_one, args, ctl, progress)
+    _raise_if_interrupted(ii[I_STATUS])
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
     return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps))
@@ -1802,25 +1916,11 @@ def solve_batch_compiled(
         out = np.zeros((B, 1, m))
     ylast, evy, nf = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m + 2))
     ii, ff = np.zeros((B, _NI), dtype=np.int64), np.zeros((B, _NF))
-    _solve_batch(
-        code,
-        t_eval,
-        Y0,
-        float(rtol),
-        float(atol),
-        dtv,
-        dt_given,
-        float(max_step),
-        int(max_steps),
-        p,
-        out,
-        ke,
-        ylast,
-        evy,
-        nf,
-        ii,
-        ff,
-    )
+    ctl = np.zeros(1 + B)
+    args = (code, t_eval, Y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
+    args += (int(max_steps), p, out, ke, ylast, evy, nf, ii, ff, ctl)
+    _call_interruptibly(_solve_batch, args, ctl)
+    _raise_if_interrupted(ii[:, I_STATUS])
     status = ii[:, I_STATUS].copy()
     n_out = ii[:, I_NOUT].copy()
     is_event = (status == EVENT_OBSTACLE) | (status == EVENT_AGENTS)
