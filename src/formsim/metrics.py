@@ -70,7 +70,7 @@ METRICS: dict[str, Metric] = {
     "t_final": Metric("s", "end time", "the last sample's time, or the event's"),
 }
 
-#: The claims of Theorem 1 that ``compute_metrics(...)["claims"]`` checks (EQUATIONS.md §9).
+#: The claims of Theorem 1 that ``compute_metrics(...)["claims"]`` checks (docs/equations.md §9).
 CLAIMS = ("C1", "C2", "C3", "C4", "C5")
 
 
@@ -80,10 +80,44 @@ def metric_label(name: str) -> str:
     return f"{m.label} ({m.unit})" if m.unit else m.label
 
 
+#: Bytes that one block of ``(samples, rows, n, d)`` pair differences may take in
+#: :func:`formation_error_series` and the minimum pair distance: past it they go over
+#: blocks of samples (and of agent rows, when one sample alone is larger), so memory is
+#: ``O(PAIR_BUDGET)`` whatever ``n`` and ``T``. Each pair's value is computed as in one
+#: pass over all of them, so the results are the same bit for bit.
+PAIR_BUDGET = 64 * 2**20
+
+
+def _pair_blocks(T: int, n: int, d: int):
+    """``(samples, rows)`` slices covering ``(T, n)`` whose ``(samples, rows, n, d)``
+    float64 pair differences fit :data:`PAIR_BUDGET` (one sample and one row at least)."""
+    per_sample = 8 * n * n * d
+    if per_sample <= PAIR_BUDGET:
+        step = max(1, PAIR_BUDGET // per_sample)
+        for lo in range(0, T, step):
+            yield slice(lo, lo + step), slice(0, n)
+        return
+    rows = max(1, PAIR_BUDGET // (8 * n * d))
+    for k in range(T):
+        for lo in range(0, n, rows):
+            yield slice(k, k + 1), slice(lo, lo + rows)
+
+
 def formation_error_series(x: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """``max_{i,j} | ||x_i - x_j|| - h_ij |`` per sample; ``x`` is ``(T, n, d)`` -> ``(T,)``."""
-    diff = x[:, :, None, :] - x[:, None, :, :]
-    return np.abs(np.sqrt(np.einsum("...k,...k->...", diff, diff)) - h).max(axis=(1, 2))
+    """``max_{i,j} | ||x_i - x_j|| - h_ij |`` per sample; ``x`` is ``(T, n, d)`` -> ``(T,)``.
+
+    In blocks of samples and agent rows of at most :data:`PAIR_BUDGET` bytes.
+    """
+    T, n, d = x.shape
+    if T * n * n * d * 8 <= PAIR_BUDGET:
+        diff = x[:, :, None, :] - x[:, None, :, :]
+        return np.abs(np.sqrt(np.einsum("...k,...k->...", diff, diff)) - h).max(axis=(1, 2))
+    out = np.full(T, -np.inf)
+    for ts, rs in _pair_blocks(T, n, d):
+        diff = x[ts, rs, None, :] - x[ts, None, :, :]
+        err = np.abs(np.sqrt(np.einsum("...k,...k->...", diff, diff)) - h[rs]).max(axis=(1, 2))
+        out[ts] = np.maximum(out[ts], err)
+    return out
 
 
 def velocity_disagreement_series(v: np.ndarray) -> np.ndarray:
@@ -92,15 +126,37 @@ def velocity_disagreement_series(v: np.ndarray) -> np.ndarray:
 
 
 def _min_pair_distance(x: np.ndarray) -> float | None:
-    n = x.shape[-2]
+    T, n, d = x.shape
     if n < 2:
         return None
-    i, j = np.triu_indices(n, 1)
-    return float(np.linalg.norm(x[..., i, :] - x[..., j, :], axis=-1).min())
+    if T * n * n * d * 8 <= PAIR_BUDGET:
+        i, j = np.triu_indices(n, 1)
+        return float(np.linalg.norm(x[..., i, :] - x[..., j, :], axis=-1).min())
+    best = np.inf
+    for ts, rs in _pair_blocks(T, n, d):
+        diff = x[ts, rs, None, :] - x[ts, None, :, :]  # rows i against every j
+        dist = np.linalg.norm(diff, axis=-1)
+        upper = np.arange(n)[None, :] > np.arange(n)[rs, None]  # the pairs j > i
+        if upper.any():
+            best = min(best, float(dist[:, upper].min()))
+    return best
+
+
+def _max_norm(u: np.ndarray) -> float:
+    """``max ||u_i||`` over samples and agents; without overflow where ``u`` is finite."""
+    peak = float(np.linalg.norm(u, axis=-1).max())
+    if np.isinf(peak) and np.isfinite(u).all():  # the squares overflowed, not the norm
+        peak = float(np.hypot.reduce(u, axis=-1).max() if u.shape[-1] > 1 else np.abs(u).max())
+    return peak
+
+
+def _finite(value):
+    """``value`` as a float, or None where it is None or not finite (an overflow)."""
+    return None if value is None or not np.isfinite(value) else float(value)
 
 
 def _claim(holds: bool, value, note: str, tested: bool = True) -> dict:
-    val = None if value is None else float(value)
+    val = _finite(value)
     return {"holds": bool(holds), "value": val, "note": note, "tested": bool(tested)}
 
 
@@ -113,6 +169,7 @@ def compute_metrics(
     lyapunov: np.ndarray,
     status: str,
     event=None,
+    overflowed: list | None = None,
 ) -> dict:
     """All metrics of one run.
 
@@ -128,14 +185,40 @@ def compute_metrics(
         ``"ok"``, ``"collision"`` or ``"diverged"``.
     event : EventInfo or None
         Where the run stopped; its state counts for distances and clearances.
+    overflowed : list, optional
+        Gets the names of the metrics that overflowed (``"control_effort"``,
+        ``"min_obstacle_clearance[1]"``, ...), which are ``None``.
 
     Returns
     -------
     dict
         The keys listed in the core issue (``formation_error``, ...,
-        ``claims``) plus ``t_final``. Values are floats, lists, ``None`` (not
-        applicable, e.g. never converged) or, for ``claims``, dicts.
+        ``claims``) plus ``t_final``. Values are finite floats, lists, ``None`` (not
+        applicable, e.g. never converged, or not finite: an overflow) or, for
+        ``claims``, dicts.
     """
+    with np.errstate(over="ignore", invalid="ignore"):  # overflows become None below
+        metrics, clear, ef, ev, inside_zone, max_inc = _raw_metrics(
+            scenario, t, x, v, u, lyapunov, status, event
+        )
+    hit_obstacle = event is not None and event.obstacle is not None
+    metrics["claims"] = _claims(
+        scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc, status, hit_obstacle
+    )
+    # Positions or speeds near the float range overflow squares and sums: such a metric
+    # is not defined (None), never inf or NaN.
+    lost = overflowed if overflowed is not None else []
+    for key, value in metrics.items():
+        if isinstance(value, float) and not np.isfinite(value):
+            metrics[key] = None
+            lost.append(key)
+    metrics["min_obstacle_clearance"] = [_finite(c) for c in clear]
+    lost.extend(f"min_obstacle_clearance[{k}]" for k, c in enumerate(clear) if _finite(c) is None)
+    return metrics
+
+
+def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event):
+    """The metrics as computed, overflows (inf, NaN) included; see :func:`compute_metrics`."""
     h = scenario.formation.distances
     ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
     ef = formation_error_series(x, h)
@@ -167,14 +250,10 @@ def compute_metrics(
         "lyapunov_initial": float(lyapunov[0]),
         "lyapunov_final": float(lyapunov[-1]),
         "lyapunov_max_increase": max_inc,
-        "max_control": float(np.linalg.norm(u, axis=-1).max()),
+        "max_control": _max_norm(u),
         "t_final": float(t[-1] if event is None else event.t),
     }
-    hit_obstacle = event is not None and event.obstacle is not None
-    metrics["claims"] = _claims(
-        scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc, status, hit_obstacle
-    )
-    return metrics
+    return metrics, list(clear), ef, ev, inside_zone, max_inc
 
 
 def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstacle) -> dict:

@@ -13,6 +13,7 @@ from .dynamics import ClosedLoop
 from .errors import FormsimError
 from .integrate import solve
 from .integrate.driver import output_grid
+from .integrate.outcomes import Outcome
 from .metrics import compute_metrics
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
@@ -52,8 +53,10 @@ def simulate(
         protocol without saturation, methods rk4 and dopri5), else numpy. Both give
         the same result to rounding (tested to 1e-10).
     progress
-        Called with the simulated time after every accepted step (numpy backend; the
-        compiled loop reports once, at the end).
+        Called with the simulated time after every accepted step (numpy backend); the
+        compiled loop reports from its waiting thread, about 20 times a second after the
+        first second, and at the end. Ctrl-C (KeyboardInterrupt) stops either backend
+        within about one step.
     **options
         Overrides of the ``[time]`` table: ``t_final``, ``dt``, ``method``,
         ``rtol``, ``atol``, ``max_steps``.
@@ -64,7 +67,19 @@ def simulate(
         ``t`` ``(T,)``; ``x``, ``v``, ``u`` ``(T, n, d)``; ``u_terms``;
         ``status`` in ``{"ok", "collision", "diverged"}``; ``message``; ``metrics``.
         After an event the arrays hold the samples strictly before it and
-        ``result.event`` holds the event state. Nothing stored is NaN or inf.
+        ``result.event`` holds the event state. Nothing stored is NaN or inf: where the
+        input or ``V`` overflows at a sample the run ends there as ``"diverged"``, and an
+        adaptive run whose step size collapses ends as ``"diverged"`` within a bounded
+        number of steps (:func:`formsim.integrate.solve`); the message names the agent,
+        the obstacle or pair, and the time. A metric that overflows is ``None``.
+
+    Raises
+    ------
+    FormsimError
+        Also when the input or ``V`` is not finite at the initial state (the run cannot
+        start).
+    KeyboardInterrupt
+        On Ctrl-C, from either backend.
     """
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
@@ -79,7 +94,16 @@ def simulate(
 
         before = compile_count(_compiled._solve_one)
         sol = _compiled.solve_compiled(
-            scenario, t_eval, y0, tc.method, tc.rtol, tc.atol, tc.dt, tc.max_steps, loop=loop
+            scenario,
+            t_eval,
+            y0,
+            tc.method,
+            tc.rtol,
+            tc.atol,
+            tc.dt,
+            tc.max_steps,
+            loop=loop,
+            progress=progress,
         )
         after = compile_count(_compiled._solve_one)
         compiled = (
@@ -108,8 +132,71 @@ def simulate(
     return result
 
 
+#: Bytes that one chunk of stored samples may take as ``(samples, n, n, d)`` float64 pair
+#: arrays when :func:`_package` evaluates the protocol at the samples: the terms broadcast
+#: over all pairs, so the samples go in chunks of ``PACKAGE_BUDGET // (8 n^2 d)`` (at
+#: least one). A run whose samples fit in one chunk is evaluated in one call, as before.
+PACKAGE_BUDGET = 64 * 2**20
+
+
+def _stored_inputs(protocol, x, v, t, filtered: bool):
+    """``(u_terms, u_nominal, u, V)`` at the stored samples, in chunks of samples.
+
+    Every term is evaluated per sample (leading axes broadcast), so a chunk's values are
+    those of one call over all samples.
+    """
+    T, n, d = x.shape
+    chunk = max(1, PACKAGE_BUDGET // (8 * n * n * d))
+    if T <= chunk:
+        u_terms = protocol.control_terms(x, v, t)
+        u_nominal = sum(u_terms.values())
+        u = protocol.control(x, v, t) if filtered else u_nominal
+        return u_terms, u_nominal, u, protocol.lyapunov(x, v)
+    u_terms, u_nominal, u, lyap = {}, np.empty_like(x), np.empty_like(x), np.empty(T)
+    for lo in range(0, T, chunk):
+        sl = slice(lo, lo + chunk)
+        terms = protocol.control_terms(x[sl], v[sl], t[sl])
+        for name, arr in terms.items():
+            u_terms.setdefault(name, np.empty_like(x))[sl] = arr
+        u_nominal[sl] = sum(terms.values())
+        u[sl] = protocol.control(x[sl], v[sl], t[sl]) if filtered else u_nominal[sl]
+        lyap[sl] = protocol.lyapunov(x[sl], v[sl])
+    return u_terms, u_nominal, (u if filtered else u_nominal), lyap
+
+
+def _first_overflow(u_terms, u_nominal, u, lyap, v):
+    """The first stored sample where a derived quantity is not finite, as ``(k, words,
+    agents)``, or None. ``words`` names the quantity and the agents, for
+    :attr:`Outcome.QUANTITY_OVERFLOW <formsim.integrate.outcomes.Outcome>`."""
+    named = [(f"the {name} term of the input", arr) for name, arr in u_terms.items()]
+    named += [("the input u", u_nominal), ("the applied input u", u)]
+    bad = ~np.isfinite(lyap)
+    for _, arr in named:
+        bad |= ~np.isfinite(arr).all(axis=(1, 2))
+    if not bad.any():
+        return None
+    k = int(np.argmax(bad))
+    for words, arr in named:
+        agents = [int(i) for i in np.flatnonzero(~np.isfinite(arr[k]).all(axis=1))]
+        if agents:
+            return k, f"{words} of agent(s) {agents}", tuple(agents)
+    with np.errstate(over="ignore"):
+        kinetic = 0.5 * (v[k] * v[k]).sum(axis=1)
+    fast = [int(i) for i in np.flatnonzero(~np.isfinite(kinetic))]
+    if fast:
+        return k, f"V of eq. (17) (the kinetic energy of agent(s) {fast})", tuple(fast)
+    return k, "V of eq. (17) (its potential energy)", ()
+
+
 def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str) -> Result:
-    """Turn a :class:`~formsim.integrate.Solution` into a :class:`Result` with metrics."""
+    """Turn a :class:`~formsim.integrate.Solution` into a :class:`Result` with metrics.
+
+    Nothing non-finite is stored: where ``u``, a term of it or ``V`` (eq. 17) overflows
+    at a stored sample ``k >= 1``, the run ends there as ``"diverged"`` (samples before
+    ``k``, the message naming the quantity, the agents and the time); at the first
+    sample, the run cannot start and a :class:`FormsimError` says why. A metric that
+    overflows is ``None`` and the message says so.
+    """
     tc = scenario.time
     x, v = loop.unpack(sol.y)
     t = sol.t
@@ -139,27 +226,49 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         status, message = "collision", rec.message
     elif sol.status == "failed":
         t_last = float(sol.t[-1])
-        agents, why = loop.diagnose(t_last, sol.y[-1])
+        if sol.failure is not None:  # the step size collapsed (or max_steps): at that state
+            agents, why = loop.stiffest(*sol.failure)
+        else:
+            agents, why = loop.diagnose(t_last, sol.y[-1])
         # The last stored sample is the last finite state on the output grid.
         event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
         status = "diverged"
         message = f"diverged after t={t_last:.6f} s: {sol.message}; {why}"
+    filtered = cbf or isinstance(protocol, Saturated)
+    if cbf:  # count the samples' infeasible filter calls only
+        protocol.infeasible = 0
+    with np.errstate(all="ignore"):
+        u_terms, u_nominal, u, lyap = _stored_inputs(protocol, x, v, t, filtered)
+    overflow = _first_overflow(u_terms, u_nominal, u, lyap, v)
+    if overflow is not None:
+        k, words, agents = overflow
+        if k == 0:
+            raise FormsimError(
+                "agents",
+                f"the run cannot start: {words} is not finite (overflow) at the initial "
+                f"state, t={float(t[0]):g} s; lower the gains or the initial speeds",
+            )
+        t_bad = float(t[k])
+        x, v, t, lyap = x[:k], v[:k], t[:k], lyap[:k]
+        u, u_nominal = u[:k], u_nominal[:k]
+        u_terms = {name: arr[:k] for name, arr in u_terms.items()}
+        t_last = float(t[-1])
+        event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
+        status = "diverged"
+        why = Outcome.QUANTITY_OVERFLOW.message(reason=words, t=t_bad)
+        message = f"diverged after t={t_last:.6f} s: {why}"
+        if cbf:  # count the kept samples only
+            protocol.infeasible = 0
+            protocol.control(x, v, t)
     if sol.scan_capped:
         message += (
             f" (the event scan ran out of its budget in {sol.scan_capped} steps: a contact "
             "between their probes may have been missed)"
         )
-    u_terms = protocol.control_terms(x, v, t)
-    u_nominal = sum(u_terms.values())
-    if cbf:
-        protocol.infeasible = 0
-    filtered = cbf or isinstance(protocol, Saturated)
-    u = protocol.control(x, v, t) if filtered else u_nominal
-    lyap = protocol.lyapunov(x, v)
-    for arr in (u, u_nominal, lyap, *u_terms.values()):
-        if not np.isfinite(arr).all():  # pragma: no cover - guarded by the events
-            raise FloatingPointError("non-finite control in a stored sample; please report")
-    metrics = compute_metrics(scenario, t, x, v, u, lyap, status, event)
+    overflowed: list[str] = []
+    metrics = compute_metrics(scenario, t, x, v, u, lyap, status, event, overflowed=overflowed)
+    if overflowed:
+        message += f" ({', '.join(overflowed)} overflowed: reported as null)"
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)

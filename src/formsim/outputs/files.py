@@ -89,9 +89,10 @@ def write_run(
     out.mkdir(parents=True, exist_ok=True)
     written = []
     summary = out / "summary.json"
-    atomic_write(
-        summary, (json.dumps(summary_dict(result), indent=2, ensure_ascii=False) + "\n").encode()
-    )
+    # allow_nan=False: a non-finite number is a defect upstream (metrics report an
+    # overflow as None); raise rather than write Infinity or NaN, which is not JSON.
+    text = json.dumps(summary_dict(result), indent=2, ensure_ascii=False, allow_nan=False)
+    atomic_write(summary, (text + "\n").encode())
     written.append(summary)
     csv = out / "trajectory.csv"
     write_trajectory_csv(result, csv)
