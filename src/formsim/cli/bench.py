@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from ..errors import FormsimError
-from .options import EXIT_EVENT
+from .options import EXIT_EVENT, echo
 
 
 @click.command()
@@ -33,9 +33,12 @@ def bench(quick, json_path, cases):
             raise FormsimError("--cases", f"unknown case {c!r}; choose from {', '.join(CASES)}")
     res = run_all(quick=quick, cases=names, echo=click.echo)
     if json_path:
-        Path(json_path).write_text(json.dumps(res, indent=2, default=float) + "\n")
-        click.echo(f"written to {json_path}")
+        from ..outputs.atomic import atomic_write
+
+        text = json.dumps(res, indent=2, default=float, ensure_ascii=False) + "\n"
+        atomic_write(Path(json_path), text.encode("utf-8"))
+        echo(f"written to {json_path}")
     bad = [c for c, r in res["cases"].items() if not r.get("answers_match", True)]
     if bad:
-        click.echo(f"answers differ in: {', '.join(bad)}", err=True)
+        echo(f"answers differ in: {', '.join(bad)}", err=True)
         sys.exit(EXIT_EVENT)

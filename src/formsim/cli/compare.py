@@ -12,6 +12,9 @@ from ..errors import FormsimError
 from .options import (
     EXIT_EVENT,
     EXIT_OK,
+    echo,
+    force_option,
+    fresh_out,
     load_with_sets,
     no_plots_option,
     out_option,
@@ -19,6 +22,9 @@ from .options import (
     progress_bar,
     set_option,
 )
+
+COMPARE_OUTPUTS = ("compare.csv", "compare.md", "compare_*.png")
+"""The names ``write_comparison`` writes (formsim.studies.compare)."""
 
 
 @click.command()
@@ -46,7 +52,8 @@ from .options import (
     help="A TOML file of per-protocol tables: [olfati-saber] d = 3.0 ...",
 )
 @no_plots_option()
-def compare(scenario, protocols, out, sets, params, params_file, no_plots):
+@force_option()
+def compare(scenario, protocols, out, sets, params, params_file, no_plots, force):
     """Run SCENARIO under several protocols and tabulate them on equal terms."""
     from ..studies.compare import compare as run_compare
     from ..studies.compare import parse_protocols, table_lines, write_comparison
@@ -54,12 +61,14 @@ def compare(scenario, protocols, out, sets, params, params_file, no_plots):
     names = parse_protocols(protocols)
     sc = load_with_sets(scenario, sets)
     per = parse_params(params, params_file)
-
-    results = run_compare(sc, names, per, progress=lambda name: progress_bar(sc.time.t_final, name))
-    rows = write_comparison(results, Path(out), plots=not no_plots)
+    with fresh_out(out, COMPARE_OUTPUTS, force) as tmp:
+        results = run_compare(
+            sc, names, per, progress=lambda name: progress_bar(sc.time.t_final, name)
+        )
+        rows = write_comparison(results, Path(tmp), plots=not no_plots)
     for line in table_lines(rows):
-        click.echo(line)
-    click.echo(f"written to {out}/compare.csv, compare.md")
+        echo(line)
+    echo(f"written to {out}/compare.csv, compare.md")
     sys.exit(EXIT_OK if all(r.status == "ok" for r in results.values()) else EXIT_EVENT)
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import click
 
+from .options import echo
+
 
 @click.command(name="list")
 def list_():
@@ -14,6 +16,6 @@ def list_():
     for name in builtin_names():
         sc = load_scenario(name)
         first = sc.description.split(". ")[0].replace("\n", " ")
-        click.echo(
+        echo(
             f"{name:18s} {sc.n:3d} agents, {sc.dim}-D, {len(sc.obstacles)} obstacles. {first[:70]}"
         )

@@ -23,6 +23,28 @@ EXIT_OK, EXIT_EVENT, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_INTERRUPTED = 130
 
 
+def echo(message: str = "", err: bool = False, nl: bool = True) -> None:
+    """:func:`click.echo`, which never fails on a character the terminal cannot show.
+
+    Click already writes UTF-8 to a stream that claims ASCII (a ``C`` locale); a stream
+    set to another encoding, strictly, gets ``\\xe9``-style escapes instead of an error,
+    so a scenario named "café" or "編隊" can always be printed.
+    """
+    try:
+        click.echo(message, err=err, nl=nl)
+    except UnicodeEncodeError:
+        stream = sys.stderr if err else sys.stdout
+        enc = getattr(stream, "encoding", None) or "ascii"
+        click.echo(message.encode(enc, "backslashreplace").decode(enc), err=err, nl=nl)
+
+
+def show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A :data:`warnings.showwarning` for the CLI: ``warning: MESSAGE``, on one line,
+    without the Python file and source line the default prints."""
+    text = " ".join(str(message).split())
+    echo(f"warning: {text}", err=True)
+
+
 def set_option(help: str | None = None):
     """``--set KEY=VALUE`` (repeatable), into the parameter ``sets``: scenario overrides."""
     return click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=help)
@@ -38,6 +60,24 @@ def out_option(default: str, help: str | None = None):
         show_default=True,
         help=help,
     )
+
+
+def force_option():
+    """``--force``, a flag into the parameter ``force``: replace an existing ``--out`` folder
+    even if it holds files formsim did not write."""
+    return click.option(
+        "--force",
+        is_flag=True,
+        help="Replace an existing --out folder even if it holds files formsim did not write.",
+    )
+
+
+def fresh_out(out: str, owned, force: bool):
+    """The :class:`~formsim.outputs.atomic.FreshDir` for ``--out``: checked now, before any
+    simulation, and replaced whole when the command's outputs are all written."""
+    from ..outputs.atomic import FreshDir
+
+    return FreshDir(out, owned, force=force, option="--out")
 
 
 def no_plots_option(help: str | None = None):

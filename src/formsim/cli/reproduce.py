@@ -6,14 +6,15 @@ from pathlib import Path
 
 import click
 
-from .options import out_option, progress_bar
+from .options import echo, force_option, out_option, progress_bar
 
 
 @click.command()
 @out_option("formsim-reproduce")
-def reproduce(out):
+@force_option()
+def reproduce(out, force):
     """Run the paper's Examples A and B and write REPORT.md with figures."""
     from ..outputs.report import write_report
 
-    path = write_report(Path(out), progress=progress_bar)
-    click.echo(f"report written to {path}")
+    write_report(Path(out), progress=progress_bar, force=force, option="--out")
+    echo(f"report written to {Path(out) / 'REPORT.md'}")

@@ -12,11 +12,12 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
 
 import click
 
 from ..errors import FormsimError
-from .options import EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK
+from .options import EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, echo, show_warning
 
 COMMANDS = {
     "bench": "bench:bench",
@@ -84,18 +85,28 @@ def main(argv: list[str] | None = None) -> None:
     argv : list of str, optional
         The arguments after ``formsim``; default ``sys.argv[1:]``.
     """
+    # Warnings read "warning: MESSAGE", one line, not Python's file:line and source
+    # (restored on the way out, for callers that run main() in their own process).
+    shown, warnings.showwarning = warnings.showwarning, show_warning
+    try:
+        _main(argv)
+    finally:
+        warnings.showwarning = shown
+
+
+def _main(argv: list[str] | None) -> None:
     try:
         cli.main(args=argv, prog_name="formsim", standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.UsageError as exc:
-        click.echo(f"error: {exc.format_message()}", err=True)
+        echo(f"error: {exc.format_message()}", err=True)
         sys.exit(EXIT_INPUT)
     except click.Abort:
-        click.echo("aborted", err=True)
+        echo("aborted", err=True)
         sys.exit(EXIT_INTERRUPTED)
     except FormsimError as exc:
-        click.echo(f"error: {exc}", err=True)
+        echo(f"error: {exc}", err=True)
         sys.exit(EXIT_INPUT)
     except SystemExit:
         raise
@@ -104,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     except Exception as exc:  # noqa: BLE001 - the CLI never shows a traceback
         if os.environ.get("FORMSIM_DEBUG"):
             raise
-        click.echo(
+        echo(
             f"internal error: {type(exc).__name__}: {exc} "
             "(set FORMSIM_DEBUG=1 for the traceback; please report)",
             err=True,

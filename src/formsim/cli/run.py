@@ -7,9 +7,13 @@ from pathlib import Path
 
 import click
 
+from ..errors import FormsimError
 from .options import (
     EXIT_EVENT,
     EXIT_OK,
+    echo,
+    force_option,
+    fresh_out,
     load_with_sets,
     no_plots_option,
     out_option,
@@ -18,51 +22,107 @@ from .options import (
 )
 
 
+def parse_gif_size(text: str | None) -> tuple[int, int] | None:
+    """``"800x400"`` -> ``(800, 400)`` pixels (width, height); None stays None."""
+    if text is None:
+        return None
+    w, sep, h = text.lower().partition("x")
+    if not sep or not (w.strip().isdigit() and h.strip().isdigit()):
+        raise FormsimError("--gif-size", f"{text!r} must be WIDTHxHEIGHT in pixels, e.g. 800x400")
+    return int(w), int(h)
+
+
 @click.command()
 @click.argument("scenario", default="paper-b")
 @out_option("formsim-out", help="Output directory.")
 @set_option(help="Override a scenario key, e.g. --set time.rtol=1e-10 (repeatable).")
 @no_plots_option(help="Skip the figures.")
 @click.option("--animate", is_flag=True, help="Also write animation.gif.")
-def run(scenario, out, sets, no_plots, animate):
+@click.option(
+    "--gif-size",
+    default=None,
+    metavar="WxH",
+    help="Size of animation.gif in pixels, e.g. 800x400 (default: 560 wide, shaped like the data).",
+)
+@click.option(
+    "--gif-fps",
+    type=int,
+    default=None,
+    metavar="N",
+    help="Frames per second of animation.gif (default 20).",
+)
+@click.option(
+    "--gif-trail",
+    type=float,
+    default=None,
+    metavar="SECONDS",
+    help="Trail behind each agent in animation.gif, in simulated seconds "
+    "(default: the whole path).",
+)
+@force_option()
+def run(scenario, out, sets, no_plots, animate, gif_size, gif_fps, gif_trail, force):
     """Simulate SCENARIO (a built-in name or a .toml path; default paper-b)."""
+    gif = {"size": parse_gif_size(gif_size), "fps": gif_fps, "trail": gif_trail}
+    gif = {k: v for k, v in gif.items() if v is not None}
+    if gif and not animate:
+        name = f"--gif-{next(iter(gif))}"
+        raise FormsimError(name, "shapes animation.gif, so it needs --animate")
+    if gif:  # checked now, not after the simulation
+        from ..outputs.animation import check_animation_options
+
+        check_animation_options(**gif, option_prefix="--gif-")
     sc = load_with_sets(scenario, sets)
-    result = run_one(sc, Path(out), not no_plots, animate)
+    result = run_one(sc, Path(out), not no_plots, animate, force=force, animation=gif)
     sys.exit(EXIT_OK if result.status == "ok" else EXIT_EVENT)
 
 
-def run_one(sc, out: Path, plots: bool, animate: bool, quiet: bool = False):
-    """Simulate the scenario ``sc``, write its outputs to ``out`` and, unless ``quiet``,
-    print its metrics, one per line with units; returns the :class:`~formsim.Result`."""
-    from ..outputs.files import write_run
+def run_one(
+    sc,
+    out: Path,
+    plots: bool,
+    animate: bool,
+    quiet: bool = False,
+    *,
+    force: bool = False,
+    animation: dict | None = None,
+):
+    """Simulate the scenario ``sc``, write its outputs as the folder ``out`` and, unless
+    ``quiet``, print its metrics, one per line with units; returns the
+    :class:`~formsim.Result`.
+
+    ``out`` is checked (and a fresh folder beside it made) before the simulation
+    starts, and replaced whole once every output is written (docs/outputs.md).
+    """
+    from ..outputs.files import RUN_OUTPUTS, write_run_into
     from ..simulate import simulate
 
-    with progress_bar(sc.time.t_final, f"simulating {sc.name}") as update:
-        result = simulate(sc, progress=update)
-    write_run(result, out, plots=plots, animate=animate)
+    with fresh_out(out, RUN_OUTPUTS, force) as tmp:
+        with progress_bar(sc.time.t_final, f"simulating {sc.name}") as update:
+            result = simulate(sc, progress=update)
+        write_run_into(result, tmp, plots=plots, animate=animate, animation=animation)
     if not quiet:
         m = result.metrics
         conv = m["convergence_time"]
-        click.echo(f"{sc.name}: {result.status}: {result.message}")
-        click.echo(f"  formation_error       {m['formation_error']:.6g} m")
-        click.echo(f"  velocity_disagreement {m['velocity_disagreement']:.6g} m/s")
-        click.echo(f"  convergence_time      {'never' if conv is None else f'{conv:.3f} s'}")
+        echo(f"{sc.name}: {result.status}: {result.message}")
+        echo(f"  formation_error       {m['formation_error']:.6g} m")
+        echo(f"  velocity_disagreement {m['velocity_disagreement']:.6g} m/s")
+        echo(f"  convergence_time      {'never' if conv is None else f'{conv:.3f} s'}")
         if m["min_obstacle_clearance"]:
             clear = ", ".join(f"{c:.4g}" for c in m["min_obstacle_clearance"])
-            click.echo(f"  min_obstacle_clearance [{clear}] m")
+            echo(f"  min_obstacle_clearance [{clear}] m")
         claims = " ".join(
             f"{k}={'yes' if c['holds'] else 'no'}" + ("" if c["tested"] else "(vacuous)")
             for k, c in m["claims"].items()
         )
-        click.echo(f"  claims                {claims}")
+        echo(f"  claims                {claims}")
         st = result.stats
         note = {
             "compiled": " (includes compiling the numba kernels: a first run)",
             "loaded": " (includes loading the compiled kernels from numba's cache)",
         }.get(st.get("compiled"), "")
-        click.echo(
+        echo(
             f"  solver {st['method']} ({st['backend']}): {st['nsteps']} steps, "
             f"{st['nfev']} evaluations, wall {st['wall_time']:.3f} s{note}"
         )
-        click.echo(f"  outputs in {out}/")
+        echo(f"  outputs in {out}/")
     return result

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from .options import echo
+
 
 @click.command()
 @click.argument("name")
@@ -11,4 +13,4 @@ def show(name):
     """Print a built-in scenario's TOML, to start your own from."""
     from ..scenario import builtin_text
 
-    click.echo(builtin_text(name), nl=False)
+    echo(builtin_text(name), nl=False)

@@ -18,6 +18,7 @@ from ..errors import FormsimError
 from .options import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
+    echo,
     no_plots_option,
     out_option,
     parse_sets,
@@ -125,10 +126,10 @@ def sweep(
     try:
         table, stats = run_sweep(scenario, axes, **kwargs)
     except SweepError as exc:
-        click.echo(f"error: {exc}", err=True)
+        echo(f"error: {exc}", err=True)
         sys.exit(EXIT_INTERNAL)
     except KeyboardInterrupt:
-        click.echo(
+        echo(
             f"interrupted: the finished blocks are saved in {out}/; rerun with --resume to finish",
             err=True,
         )
@@ -138,12 +139,12 @@ def sweep(
     success = table["success"].to_numpy(zero_copy_only=False)
     status = table["status"].to_pylist()
     n = table.num_rows
-    click.echo(
+    echo(
         f"sweep {scenario}: {n} runs in {stats.n_blocks} blocks of "
         f"{stats.block_size} ({stats.blocks_computed} computed, "
         f"{stats.blocks_resumed} already done)"
     )
-    click.echo(
+    echo(
         f"  success {int(success.sum())}/{n} ({100 * success.mean():.1f} %); "
         f"collisions {status.count('collision')}, diverged {status.count('diverged')}"
     )
@@ -151,8 +152,8 @@ def sweep(
         rate = ""
         if stats.blocks_resumed == 0:
             rate = f", {n / max(stats.wall_s, 1e-9):.0f} runs/s"
-        click.echo(
+        echo(
             f"  {stats.wall_s:.2f} s on {stats.workers or 1} worker(s) "
             f"(+{stats.setup_s:.2f} s to start){rate}"
         )
-    click.echo(f"  results in {Path(out)}/ (parts/, manifest.json, summary.md, summary.csv)")
+    echo(f"  results in {Path(out)}/ (parts/, manifest.json, summary.md, summary.csv)")

@@ -20,6 +20,7 @@ from .options import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    echo,
     no_plots_option,
     out_option,
     parse_sets,
@@ -179,12 +180,12 @@ def tune(
     try:
         res = run_tune(scenario, list(params), **kwargs)
     except TuneError as exc:
-        click.echo(f"error: {exc}", err=True)
+        echo(f"error: {exc}", err=True)
         sys.exit(EXIT_INTERNAL)
     except KeyboardInterrupt as exc:
         res = exc.args[0] if exc.args else None
         n = f"{res.n_after} trials are" if res is not None else "the finished trials are"
-        click.echo(
+        echo(
             f"interrupted: {n} saved in the study; rerun the same command to continue it", err=True
         )
         sys.exit(EXIT_INTERRUPTED)
@@ -197,35 +198,33 @@ def _report(res, top_table, at_bounds) -> None:
     p = res.problem
     recs = res.records
     added = res.n_after - res.n_before
-    click.echo(
+    echo(
         f"study {res.study.study_name!r} in {res.storage}: {res.n_after} trials "
         f"({added} added in {res.wall_s:.1f} s, {res.n_before} before)"
     )
-    click.echo(
+    echo(
         f"  objective {p.objective_label} ({p.statistic.text()} over "
         f"{p.runs_per_trial} run(s) per trial); constraints: "
         f"{', '.join(p.constraint_names)}"
     )
     failed = sum(r.state == "FAIL" for r in recs)
     feas = sum(r.feasible for r in recs)
-    click.echo(f"  {feas} feasible, {len(recs) - feas - failed} infeasible, {failed} failed")
+    echo(f"  {feas} feasible, {len(recs) - feas - failed} infeasible, {failed} failed")
     for line in top_table(p, recs, 5):
-        click.echo("  " + line)
+        echo("  " + line)
     if res.best is None:
-        click.echo("  no feasible trial: no best.toml written")
+        echo("  no feasible trial: no best.toml written")
     else:
         b = res.best
-        click.echo(
+        echo(
             f"  best: trial {b.number}, value {b.value:.6g}, converged in "
             f"{b.attrs.get('converged')}/{b.attrs.get('runs')} runs"
         )
         for msg in at_bounds(p, b):
-            click.echo(f"  note: {msg}")
+            echo(f"  note: {msg}")
         if not b.converged_all:
-            click.echo(
+            echo(
                 "  warning: no feasible trial converged in every run; best.toml holds "
                 "the least bad gains, not working ones"
             )
-    click.echo(
-        f"  outputs in {Path(res.files[0]).parent}/ ({', '.join(f.name for f in res.files)})"
-    )
+    echo(f"  outputs in {Path(res.files[0]).parent}/ ({', '.join(f.name for f in res.files)})")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .options import load_with_sets, set_option
+from .options import echo, load_with_sets, set_option
 
 
 @click.command()
@@ -13,7 +13,7 @@ from .options import load_with_sets, set_option
 def validate(file, sets):
     """Check a scenario file without running it."""
     sc = load_with_sets(file, sets)
-    click.echo(
+    echo(
         f"{file}: ok ({sc.name}: {sc.n} agents in {sc.dim}-D, "
         f"{len(sc.obstacles)} obstacles, method {sc.time.method})"
     )

@@ -7,6 +7,8 @@ frame with :class:`matplotlib.animation.PillowWriter`, so it needs no display.
 
 from __future__ import annotations
 
+import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +20,54 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from ..checks import integer
-from .plotting import _LEGEND_MAX, agent_colors, agent_labels, formation_edges
+from ..errors import FormsimError
+from .plotting import _LEGEND_MAX, agent_colors, agent_labels, formation_edges, missing_glyphs
 
-__all__ = ["save_animation"]
+__all__ = ["save_animation", "check_animation_options"]
+
+_SIZE_RANGE = (100, 4000)  # pixels, each side: smaller is unreadable, larger is megabytes/frame
+
+
+def check_animation_options(
+    size=None, fps=20, trail=None, max_frames=150, *, option_prefix: str = ""
+) -> tuple[tuple[int, int] | None, int, float | None, int]:
+    """Check the options of :func:`save_animation`; return them normalised.
+
+    ``option_prefix`` prefixes the names in messages (``"--gif-"`` gives ``--gif-fps``).
+
+    Raises
+    ------
+    FormsimError
+        One line naming the option: ``size`` not two whole numbers of pixels in
+        [100, 4000], ``fps`` not a whole number >= 1, ``trail`` negative or not finite,
+        ``max_frames`` below 2.
+    """
+    pre = option_prefix
+    fps = integer(f"{pre}fps", fps, minimum=1)
+    if fps > 100:
+        raise FormsimError(f"{pre}fps", f"({fps}) must be <= 100 (GIF frames last 10 ms or more)")
+    max_frames = integer("max_frames", max_frames, minimum=2)
+    if size is not None:
+        try:
+            w, h = size
+        except (TypeError, ValueError):
+            raise FormsimError(
+                f"{pre}size", f"({size!r}) must be (width, height) in pixels, e.g. (800, 400)"
+            ) from None
+        w, h = integer(f"{pre}size", w), integer(f"{pre}size", h)
+        lo, hi = _SIZE_RANGE
+        if not (lo <= w <= hi and lo <= h <= hi):
+            raise FormsimError(
+                f"{pre}size", f"({w}x{h}) must be between {lo} and {hi} pixels on each side"
+            )
+        size = (w, h)
+    if trail is not None:
+        if isinstance(trail, bool) or not isinstance(trail, int | float | np.floating | np.integer):
+            raise FormsimError(f"{pre}trail", f"expected a number of seconds, got {trail!r}")
+        trail = float(trail)
+        if not (np.isfinite(trail) and trail >= 0):
+            raise FormsimError(f"{pre}trail", f"({trail:g}) must be finite seconds, >= 0")
+    return size, fps, trail, max_frames
 
 
 def _planar(arr: np.ndarray) -> np.ndarray:
@@ -30,7 +77,15 @@ def _planar(arr: np.ndarray) -> np.ndarray:
     return np.concatenate([arr, np.zeros_like(arr)], axis=-1)
 
 
-def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: float = 80) -> Path:
+def save_animation(
+    result,
+    path,
+    fps: int = 20,
+    max_frames: int = 150,
+    dpi: float = 80,
+    size: tuple[int, int] | None = None,
+    trail: float | None = None,
+) -> Path:
     """Write an animated GIF of ``result``.
 
     Parameters
@@ -45,7 +100,13 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
         At most this many frames, evenly spaced over the stored samples (plus the
         event state, when the run ended in one).
     dpi : float
-        Resolution; the figure is 7 in wide, its height follows the data.
+        Resolution (dots per inch) at which text and lines are drawn.
+    size : (int, int), optional
+        ``(width, height)`` of the GIF in pixels. Default: 560 pixels (7 in) of plot
+        wide, plus the legend, and a height that follows the data's shape.
+    trail : float, optional
+        Length of the trail behind each agent in simulated seconds; ``0`` draws none.
+        Default: the whole path so far.
 
     Returns
     -------
@@ -55,10 +116,9 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     Raises
     ------
     FormsimError
-        ``fps`` or ``max_frames`` is not an integer, or below 1 or 2.
+        An option out of range (:func:`check_animation_options`).
     """
-    fps = integer("fps", fps, minimum=1)
-    max_frames = integer("max_frames", max_frames, minimum=2)
+    size, fps, trail, max_frames = check_animation_options(size, fps, trail, max_frames)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sc = result.scenario
@@ -82,9 +142,12 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     lo, hi = lo - pad, hi + pad
     # Shape the frame like the data (equal aspect), so it is not mostly blank.
     ratio = float((hi[1] - lo[1]) / (hi[0] - lo[0]))
-    fig = Figure(
-        figsize=(7.0, float(np.clip(6.2 * ratio, 2.5, 6.5)) + 1.0), dpi=dpi, layout="constrained"
-    )
+    keyed = n <= _LEGEND_MAX  # a legend of agents, to the right of the plot
+    if size is None:
+        figsize = (7.0 + (1.3 if keyed else 0.0), float(np.clip(6.2 * ratio, 2.5, 6.5)) + 1.0)
+    else:
+        figsize = (size[0] / dpi, size[1] / dpi)
+    fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
     ax = fig.add_subplot()
     colors = agent_colors(n)
     for ob in sc.obstacles:
@@ -120,7 +183,6 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     trails = [
         ax.plot([], [], color=colors[i], linewidth=lw, alpha=0.7, zorder=3)[0] for i in range(n)
     ]
-    edges = formation_edges(sc.formation.distances)
     links = LineCollection([], colors="0.2", linewidths=1.0, zorder=4)
     ax.add_collection(links)
     dots = ax.scatter(
@@ -142,15 +204,19 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
         fontsize="small",
         bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"),
     )
-    if n <= _LEGEND_MAX:
+    if keyed:
+        # Outside the axes: inside, it hid the agents wherever they ended (the final
+        # formation sat under "lower right" in paper-b).
         ax.legend(
             handles=[
                 Line2D([], [], color=colors[i], marker="o", label=lab)
                 for i, lab in enumerate(agent_labels(n))
             ],
             fontsize="x-small",
-            loc="lower right",
-            framealpha=0.8,
+            loc="upper left",
+            bbox_to_anchor=(1.02, 1.0),
+            borderaxespad=0.0,
+            frameon=False,
         )
     else:
         stamp.set_text(f"{n} agents")
@@ -172,9 +238,10 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     for artist in moving:
         artist.set_visible(False)
     canvas = FigureCanvasAgg(fig)
-    fig.draw_without_rendering()
-    fig.set_layout_engine(None)  # None, not "none": a placeholder engine redraws per save
-    canvas.draw()
+    with missing_glyphs():  # the title holds the scenario's name, in any script
+        fig.draw_without_rendering()
+        fig.set_layout_engine(None)  # None, not "none": a placeholder engine redraws per save
+        canvas.draw()
     background = np.asarray(canvas.buffer_rgba()).copy()
     static = [*ax.patches, ax.title, *([ax.legend_] if ax.legend_ is not None else [])]
     for artist in static:
@@ -183,12 +250,33 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
     fig.figimage(background, zorder=-1, origin="upper")
     for artist in moving:
         artist.set_visible(True)
+    moving = (trails, links, dots, stamp, mark)
     # Trails through at most ~1000 samples: long runs (8000 samples) drew 8x slower.
     trail_idx = np.unique(np.linspace(0, t.size - 1, min(t.size, 1000)).round().astype(int))
     writer = PillowWriter(fps=int(fps))
-    with writer.saving(fig, str(path), dpi):
+    # Written under a temporary name and renamed, as atomic_write does (Pillow picks
+    # the format from the suffix, so the temporary keeps ".gif").
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex}.tmp{path.suffix}")
+    try:
+        with missing_glyphs():
+            _write_frames(
+                writer, fig, tmp, dpi, frames, trail_idx, trail, t, p, ev, n, result, moving
+            )
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def _write_frames(writer, fig, tmp, dpi, frames, trail_idx, trail, t, p, ev, n, result, moving):
+    trails, links, dots, stamp, mark = moving
+    edges = formation_edges(result.scenario.formation.distances)
+    with writer.saving(fig, str(tmp), dpi):
         for k in frames:
-            past = np.append(trail_idx[trail_idx < k], k)
+            past = trail_idx[trail_idx < k]
+            if trail is not None:
+                past = past[t[past] >= t[k] - trail]
+            past = np.append(past, k)
             for i, line in enumerate(trails):
                 line.set_data(p[past, i, 0], p[past, i, 1])
             dots.set_offsets(p[k])
@@ -202,4 +290,3 @@ def save_animation(result, path, fps: int = 20, max_frames: int = 150, dpi: floa
                 label += f"\n{result.status}: {ev.kind} event"
             stamp.set_text(label)
             writer.grab_frame()
-    return path

@@ -14,9 +14,21 @@ import numpy as np
 
 from .. import __version__
 from ..results import Result
-from .atomic import atomic_write
+from .atomic import FreshDir, atomic_write
 
-__all__ = ["summary_dict", "write_run", "SUMMARY_KEYS"]
+__all__ = ["summary_dict", "write_run", "write_run_into", "SUMMARY_KEYS", "RUN_OUTPUTS"]
+
+RUN_OUTPUTS = (
+    "summary.json",
+    "trajectory.csv",
+    "trajectory.npz",
+    "scenario.toml",
+    "*.png",
+    "*.svg",
+    "animation.gif",
+)
+"""Glob patterns of the names :func:`write_run` writes (an existing folder holding
+anything else is not replaced without ``force``)."""
 
 SUMMARY_KEYS = (
     "formsim_version",
@@ -82,9 +94,59 @@ def write_trajectory_csv(result: Result, path: Path) -> None:
 
 
 def write_run(
-    result: Result, out_dir: str | Path, *, plots: bool = True, animate: bool = False
+    result: Result,
+    out_dir: str | Path,
+    *,
+    plots: bool = True,
+    animate: bool = False,
+    force: bool = False,
+    animation: dict | None = None,
 ) -> list[Path]:
-    """Write every output of one run into ``out_dir``; return the paths written."""
+    """Write every output of one run as the folder ``out_dir``, replacing it whole.
+
+    The files are written into a new folder beside ``out_dir``, which then replaces
+    it (:class:`~formsim.outputs.atomic.FreshDir`): ``out_dir`` holds this run's files
+    and no other, or, if writing fails (a full disk), what it held before.
+
+    Parameters
+    ----------
+    result : Result
+    out_dir : str or Path
+        The output folder; an existing one is replaced if it holds only names of
+        :data:`RUN_OUTPUTS`, else refused unless ``force``.
+    plots, animate : bool
+        Write the figures; write ``animation.gif``.
+    force : bool
+        Replace an existing ``out_dir`` whatever it holds.
+    animation : dict, optional
+        Keyword arguments of :func:`~formsim.outputs.animation.save_animation`
+        (``size``, ``fps``, ``trail``).
+
+    Returns
+    -------
+    list of Path
+        The paths written, inside ``out_dir``.
+    """
+    fresh = FreshDir(out_dir, RUN_OUTPUTS, force=force, option="out_dir")
+    with fresh as tmp:
+        written = write_run_into(result, tmp, plots=plots, animate=animate, animation=animation)
+    return [fresh.target / p.relative_to(tmp) for p in written]
+
+
+def write_run_into(
+    result: Result,
+    out_dir: str | Path,
+    *,
+    plots: bool = True,
+    animate: bool = False,
+    animation: dict | None = None,
+) -> list[Path]:
+    """Write every output of one run into the folder ``out_dir``, file by file.
+
+    Each file is replaced atomically, but the folder is not: files of an earlier run
+    that this one does not write stay. Use it on a fresh folder (the CLI's
+    :class:`~formsim.outputs.atomic.FreshDir`); :func:`write_run` does both.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -120,6 +182,6 @@ def write_run(
         from .animation import save_animation
 
         gif = out / "animation.gif"
-        save_animation(result, gif)
+        save_animation(result, gif, **(animation or {}))
         written.append(gif)
     return written

@@ -29,7 +29,10 @@ Kinds (:data:`FIGURES` are the standard six, in the paper's order):
 from __future__ import annotations
 
 import difflib
-from collections.abc import Sequence
+import re
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +45,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 from matplotlib.ticker import NullFormatter
+
+from ..errors import FormsimWarning
+from .atomic import atomic_write
 
 __all__ = [
     "FIGURES",
@@ -204,14 +210,57 @@ def save_figures(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for kind in kinds:
-        fig = plot(result, kind)
-        for fmt in formats:
-            path = out / f"{kind}.{fmt}"
-            fig.savefig(path, dpi=dpi, format=fmt)
-            written.append(path)
-        fig.clear()  # made without pyplot: dropping it frees it, nothing to close
+    with missing_glyphs():
+        for kind in kinds:
+            fig = plot(result, kind)
+            for fmt in formats:
+                path = out / f"{kind}.{fmt}"
+                atomic_write(path, lambda f, fig=fig, fmt=fmt: fig.savefig(f, dpi=dpi, format=fmt))
+                written.append(path)
+            fig.clear()  # made without pyplot: dropping it frees it, nothing to close
     return written
+
+
+_GLYPHS_WARNED: set[str] = set()
+_GLYPH = re.compile(r"Glyph (\d+) .*missing from font\(s\) (.+?)\.?$")
+
+
+@contextmanager
+def missing_glyphs() -> Iterator[None]:
+    """Gather matplotlib's "Glyph N missing from font(s)" warnings, one per character and
+    figure, into one :class:`~formsim.errors.FormsimWarning` naming the characters.
+
+    A scenario named "編隊" is drawn with the bundled DejaVu fonts, which lack CJK
+    glyphs: the figures are written, with boxes for those characters.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    chars: dict[str, None] = {}
+    fonts: dict[str, None] = {}
+    for w in caught:
+        m = _GLYPH.match(str(w.message))
+        if m is None:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+            continue
+        chars[chr(int(m.group(1)))] = None
+        fonts[m.group(2)] = None
+    text = ""
+    if chars:
+        text = (
+            f"the font lacks {' '.join(chars)} (used in the figure titles), drawn as boxes; "
+            f"fonts tried: {', '.join(fonts)}. Set matplotlib's font.family to a font that "
+            "has them (e.g. Noto Sans CJK) to draw them"
+        )
+    # Once per process: the figures and the GIF of one run draw the same title, and
+    # catch_warnings above resets the registry that would otherwise say "once".
+    if text and text not in _GLYPHS_WARNED:
+        _GLYPHS_WARNED.add(text)
+        warnings.warn(
+            text,
+            FormsimWarning,
+            stacklevel=1,
+        )
 
 
 # -- shared pieces -------------------------------------------------------------

@@ -14,9 +14,14 @@ import numpy as np
 from ..metrics import formation_error_series
 from ..scenario import load_scenario
 from ..simulate import simulate
-from .files import write_run
+from .atomic import FreshDir, atomic_write
+from .files import write_run_into
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "REPORT_OUTPUTS"]
+
+REPORT_SCENARIOS = ("paper-a", "paper-b", "paper-b-tracking")
+REPORT_OUTPUTS = ("REPORT.md", *REPORT_SCENARIOS)
+"""The names :func:`write_report` writes at the top of its folder."""
 
 # (paper figure number, caption as printed, our figure kind)
 PAPER_FIGURES = {
@@ -119,23 +124,29 @@ def _evidence(r) -> dict:
     }
 
 
-def write_report(out: Path, progress=None) -> Path:
-    """Run paper-a, paper-b and paper-b-tracking into ``out`` and write ``out/REPORT.md``."""
+def write_report(out: Path, progress=None, *, force: bool = False, option: str = "out") -> Path:
+    """Run paper-a, paper-b and paper-b-tracking and write them, with ``REPORT.md``, as
+    the folder ``out``.
+
+    ``out`` is checked before the first run and replaced whole once everything is
+    written (:class:`~formsim.outputs.atomic.FreshDir`); an existing ``out`` holding
+    names other than :data:`REPORT_OUTPUTS` is refused unless ``force``. ``option`` names
+    ``out`` in error messages. Returns the path of ``REPORT.md``.
+    """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for name in ("paper-a", "paper-b", "paper-b-tracking"):
-        sc = load_scenario(name)
-        ctx = progress(sc.time.t_final, f"simulating {name}") if progress else nullcontext()
-        with ctx as update:
-            results[name] = simulate(sc, progress=update)
-        write_run(results[name], out / name)
-    # How long the formation takes to form, from the printed start: a longer run.
-    long = simulate(load_scenario("paper-a", {"time.t_final": 600.0, "time.dt": 0.1}))
-    text = _render(results, long)
-    path = out / "REPORT.md"
-    path.write_text(text, encoding="utf-8")
-    return path
+    fresh = FreshDir(out, REPORT_OUTPUTS, force=force, option=option)
+    with fresh as tmp:
+        results = {}
+        for name in REPORT_SCENARIOS:
+            sc = load_scenario(name)
+            ctx = progress(sc.time.t_final, f"simulating {name}") if progress else nullcontext()
+            with ctx as update:
+                results[name] = simulate(sc, progress=update)
+            write_run_into(results[name], tmp / name)
+        # How long the formation takes to form, from the printed start: a longer run.
+        long = simulate(load_scenario("paper-a", {"time.t_final": 600.0, "time.dt": 0.1}))
+        atomic_write(tmp / "REPORT.md", _render(results, long).encode("utf-8"))
+    return fresh.target / "REPORT.md"
 
 
 def _render(results: dict, long) -> str:
