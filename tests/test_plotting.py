@@ -182,7 +182,7 @@ def test_paths_draws_obstacles_in_view(paper_b):
 
 
 def test_distances_consecutive_pairs_and_references(paper_b):
-    fig = plotting.plot(paper_b, "distances")
+    fig = plotting.plot(paper_b, "distances", pairs="consecutive")
     top, bottom = fig.axes
     labels = [ln.get_label() for ln in top.get_lines()[:4]]
     assert labels == ["‖x0 − x1‖", "‖x1 − x2‖", "‖x2 − x3‖", "‖x3 − x0‖"]
@@ -280,7 +280,7 @@ def test_many_agents_get_a_colorbar_not_a_legend():
     fig = plotting.plot(r, "positions")
     texts = _legend_texts(fig)
     assert not any(t.startswith("agent") for t in texts)
-    assert any("agent (1–12)" in ax.get_ylabel() for ax in fig.axes)  # the colorbar
+    assert any("agent (0–11)" in ax.get_ylabel() for ax in fig.axes)  # the colorbar
     assert sum(len(ax.get_lines()) for ax in fig.axes[:2]) == 24
     fig = plotting.plot(r, "paths")
     assert "paths of 12 agents" in _legend_texts(fig)
@@ -328,3 +328,104 @@ def test_animation_writes_a_gif(case, request, tmp_path):
 def test_animation_checks_its_arguments(paper_b, tmp_path):
     with pytest.raises(ValueError, match="max_frames"):
         save_animation(paper_b, tmp_path / "x.gif", max_frames=1)
+
+
+# -- issue 12: the pairs that matter, agents from 0, 3-D without empty space ----------
+
+
+def _pentagon_off(t_final=0.05):
+    """A regular pentagon of side 1.2 with agent 0 pushed 0.3 m outwards, run briefly:
+    its diagonals (0, 2) and (0, 3) are further from h than any edge."""
+    ang = 2 * np.pi * np.arange(5) / 5
+    pos = 1.2 / (2 * np.sin(np.pi / 5)) * np.column_stack([np.cos(ang), np.sin(ang)])
+    pos[0] *= 1 + 0.3 / np.linalg.norm(pos[0])
+    data = {
+        "name": "pentagon-off",
+        "time": {"t_final": t_final, "dt": 0.01, "method": "rk4"},
+        "agents": {"positions": pos.tolist(), "velocities": np.zeros((5, 2)).tolist()},
+        "graph": {"kind": "ring"},
+        "formation": {"shape": "polygon", "side": 1.2},
+        "protocol": {"name": "paper"},
+    }
+    return formsim.simulate(scenario_from_dict(data))
+
+
+def _pair_lines(ax):
+    return {ln.get_label(): ln for ln in ax.get_lines() if ln.get_label().startswith("‖")}
+
+
+def test_distances_draw_the_pair_that_sets_formation_error():
+    """Reproducer: the pentagon's worst pair, a diagonal, was left out of the figure."""
+    r = _pentagon_off()
+    h = r.scenario.formation.distances
+    x = r.x[-1]
+    err = np.abs(np.linalg.norm(x[:, None] - x[None], axis=-1) - h)
+    i, j = np.unravel_index(np.argmax(np.triu(err, 1)), err.shape)
+    assert {int(i), int(j)} in ({0, 2}, {0, 3})  # a diagonal, not an edge
+    assert err[i, j] == pytest.approx(r.metrics["formation_error"], rel=1e-9)
+    assert plotting.worst_pair(x, h) == (int(i), int(j))
+    fig = plotting.plot(r, "distances")
+    lines = _pair_lines(fig.axes[0])
+    worst = [lab for lab in lines if "sets formation_error" in lab]
+    assert len(worst) == 1 and worst[0].startswith(f"‖x{i} − x{j}‖")
+    edges = [f"‖x{a} − x{b}‖" for a, b in plotting.formation_edges(h)]
+    assert len(edges) == 5 and set(edges) <= set(lines)
+    assert len(lines) == 6
+    widths = {lab: ln.get_linewidth() for lab, ln in lines.items()}
+    assert widths[worst[0]] > 2 * max(w for lab, w in widths.items() if lab != worst[0])
+
+
+def test_distances_of_a_lattice_draw_its_edges_not_ring_pairs():
+    """Reproducer: a 6-column grid got the pairs (i, i+1), across row ends too."""
+    r = formsim.simulate(formsim.load_scenario("swarm-24", {"time.t_final": 0.5}))
+    h = r.scenario.formation.distances
+    edges = {(int(a), int(b)) for a, b in plotting.formation_edges(h)}
+    assert (5, 6) not in edges  # the end of one row and the start of the next
+    fig = plotting.plot(r, "distances")
+    lines = _pair_lines(fig.axes[0])
+    pairs = {
+        tuple(int(v) for v in lab.split("‖")[1].replace("x", "").split(" − ")) for lab in lines
+    }
+    worst = plotting.worst_pair(r.x[-1], h)
+    assert len(pairs) == 10 and worst in pairs
+    assert pairs - {worst} <= edges
+    assert any("of 38 edges" in t for t in _legend_texts(fig))
+
+
+def test_colorbar_numbers_agents_from_zero():
+    fig = plotting.plot(_ring(12), "positions")
+    bar = next(ax for ax in fig.axes if "agent (" in ax.get_ylabel())
+    ticks = bar.get_yticks()
+    lo, hi = bar.get_ylim()
+    shown = [tk for tk in ticks if lo - 1e-9 <= tk <= hi + 1e-9]
+    assert (lo, hi) == (0, 11) and shown[0] == 0 and shown[-1] <= 11
+    assert all(float(tk).is_integer() for tk in shown)
+
+
+def test_3d_paths_fit_the_data_at_equal_scale():
+    """Reproducer: the 3-D view was a cube on the longest span, mostly empty."""
+    r = formsim.simulate(formsim.load_scenario("octahedron-3d", {"time.t_final": 20.0}))
+    fig = plotting.plot(r, "paths")
+    ax3, xy, xz = fig.axes
+    spans = np.array([np.ptp(ax3.get_xlim()), np.ptp(ax3.get_ylim()), np.ptp(ax3.get_zlim())])
+    box = np.asarray(ax3.get_box_aspect())
+    assert np.allclose(spans / box, (spans / box)[0])  # one scale on the three axes
+    data = np.ptp(r.x.reshape(-1, 3), axis=0)
+    assert spans[0] > 2.5 * spans[1]  # a flight along x: no longer a cube
+    assert np.all(spans >= data)
+    for ax in (xy, xz):
+        assert ax.get_aspect() == 1.0 and ax.get_adjustable() == "box"
+        assert np.ptp(ax.get_xlim()) > 2.5 * np.ptp(ax.get_ylim())
+    width, height = fig.get_size_inches()
+    assert height < 0.3 * width
+
+
+def test_animation_size_and_trail(paper_b, tmp_path):
+    path = save_animation(paper_b, tmp_path / "a.gif", max_frames=5, size=(800, 400), trail=2.0)
+    with Image.open(path) as im:
+        assert im.size == (800, 400)
+    assert [p.name for p in tmp_path.iterdir()] == ["a.gif"]  # no temporary left
+    with pytest.raises(ValueError, match=r"^size \(50x400\) must be between 100 and 4000"):
+        save_animation(paper_b, tmp_path / "b.gif", size=(50, 400))
+    with pytest.raises(ValueError, match=r"^trail \(-1\) must be finite seconds"):
+        save_animation(paper_b, tmp_path / "b.gif", trail=-1)

@@ -3,7 +3,8 @@
 Every function draws on a :class:`matplotlib.figure.Figure` made without pyplot
 (so nothing here needs a display, and nothing is left open in pyplot's figure
 manager), or on axes the caller passes. Each agent keeps the colour of
-:func:`agent_colors` in every figure and is labelled from 1, as in the paper.
+:func:`agent_colors` in every figure and is numbered from 0, as in formsim's data and
+messages, in legends and colour bars alike (the paper's Agent k is agent k-1).
 
 Kinds (:data:`FIGURES` are the standard six, in the paper's order):
 
@@ -16,8 +17,11 @@ Kinds (:data:`FIGURES` are the standard six, in the paper's order):
     formation snapshots (Figs 5, 10). 3-D runs get a 3-D view and the x-y and
     x-z projections.
 ``distances``
-    ``||x_i - x_j||`` of the pairs ``(i, i+1 mod n)`` against the desired
-    ``h_ij``, and the error ``| ||x_i - x_j|| - h_ij |`` on a log scale (Figs 6, 11).
+    ``||x_i - x_j||`` against the desired ``h_ij``, and the error
+    ``| ||x_i - x_j|| - h_ij |`` on a log scale (Figs 6, 11), for the pairs that
+    matter: the formation's edges (:func:`formation_edges`) and the pair that sets
+    ``formation_error`` at the end (drawn thicker and named in the legend), at most 10
+    (``pairs="consecutive"``, ``"all"`` or a list for others).
 ``controls``
     ``u_i(t)``, one panel per axis (Figs 7, 12).
 ``lyapunov``
@@ -44,7 +48,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
-from matplotlib.ticker import NullFormatter
+from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from ..errors import FormsimWarning
 from .atomic import atomic_write
@@ -347,8 +351,11 @@ def _finish(fig: Figure, axes, title: str, owned: bool) -> None:
         axes[0].set_title(title, fontsize="medium")
 
 
-def _agent_key(fig: Figure, axes, n: int, owned: bool, extra=(), legend: bool = True) -> None:
-    """A legend naming the agents (n <= 10) or a colorbar of agent numbers."""
+def _agent_key(
+    fig: Figure, axes, n: int, owned: bool, extra=(), legend: bool = True, below: bool = False
+) -> None:
+    """A legend naming the agents (n <= 10) or a colorbar of agent numbers; ``below`` puts
+    the legend under the panels, in rows (for a wide, short figure)."""
     handles = list(extra)
     if n <= _LEGEND_MAX:
         colors = agent_colors(n)
@@ -356,15 +363,29 @@ def _agent_key(fig: Figure, axes, n: int, owned: bool, extra=(), legend: bool = 
             Line2D([], [], color=colors[i], label=lab) for i, lab in enumerate(agent_labels(n))
         ] + handles
     elif legend:
-        sm = ScalarMappable(norm=Normalize(1, n), cmap=colormaps["viridis"])
+        # Agents from 0, as in the legends, the data and the messages.
+        sm = ScalarMappable(norm=Normalize(0, n - 1), cmap=colormaps["viridis"])
         cb = fig.colorbar(sm, ax=axes, shrink=0.8, pad=0.01)
-        cb.set_label(f"agent (1–{n})")
+        cb.locator = MaxNLocator(nbins=8, integer=True)
+        cb.update_ticks()
+        cb.set_label(f"agent (0–{n - 1})")
     if not (legend and handles):
         return
-    if owned:
+    if owned and below:
+        fig.legend(
+            handles=handles,
+            loc="outside lower center",
+            ncols=min(len(handles), _LEGEND_COLUMNS),
+            fontsize="small",
+            frameon=False,
+        )
+    elif owned:
         fig.legend(handles=handles, loc="outside right upper", fontsize="small", frameon=False)
     else:
         axes[0].legend(handles=handles, fontsize="small", loc="best")
+
+
+_LEGEND_COLUMNS = 7
 
 
 def _event_handle(result):
@@ -656,11 +677,19 @@ def _draw_3d(ax, result) -> None:
         pts.append(ob.center + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
     pts = np.concatenate(pts)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    mid, half = (lo + hi) / 2, max((hi - lo).max() / 2, 1e-9) * 1.05
-    ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[1] - half, mid[1] + half)
-    ax.set_zlim(mid[2] - half, mid[2] + half)
-    ax.set_box_aspect((1, 1, 1), zoom=0.85)  # room for the z label beside the next panel
+    # Each axis spans its own data (a cube on the longest span left a flight along x
+    # mostly empty space in y and z), and the box is shaped like the spans, so the
+    # scale stays equal on all three; a flat axis keeps a fifth of the longest, to be seen.
+    span = hi - lo
+    longest = max(float(span.max()), 1e-9)
+    span = np.maximum(span, 0.35 * longest) + 0.06 * longest
+    mid = (lo + hi) / 2
+    ax.set_xlim(mid[0] - span[0] / 2, mid[0] + span[0] / 2)
+    ax.set_ylim(mid[1] - span[1] / 2, mid[1] + span[1] / 2)
+    ax.set_zlim(mid[2] - span[2] / 2, mid[2] + span[2] / 2)
+    ax.set_box_aspect(tuple(span / longest), zoom=0.95)
+    for axis, share in zip((ax.xaxis, ax.yaxis, ax.zaxis), span / longest, strict=True):
+        axis.set_major_locator(MaxNLocator(max(2, round(6 * share))))  # short axes: few ticks
 
 
 def _paths_1d(result, ax, owned, fig):
@@ -704,6 +733,20 @@ def _plane_figsize(result, dims) -> tuple[float, float]:
     return width + 3.2, float(np.clip(width * ratio, 3.0, 8.0)) + 1.1
 
 
+def _all_figsize(result) -> tuple[float, float]:
+    """The 3-D view and two projections: as tall as the flatter projection needs."""
+    _, x = _with_event(result, "x")
+    pts = [x.reshape(-1, x.shape[-1])[:, :3]]
+    for ob in result.scenario.obstacles:
+        pts.append(ob.center[:3] + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
+    span = np.maximum(np.ptp(np.concatenate(pts), axis=0), 1e-9)
+    ratio = max(span[1] / span[0], span[2] / span[0])
+    n = result.scenario.n
+    entries = (n if n <= _LEGEND_MAX else 1) + 6 + (result.event is not None)
+    legend = 0.25 * -(-entries // _LEGEND_COLUMNS)  # rows of the legend below, in
+    return 16.0, float(np.clip(4.6 * ratio, 2.0, 4.6)) + 1.0 + legend
+
+
 def _paths(result, ax=None, snapshots=None, view=None, legend=True) -> Figure:
     d, n = result.scenario.dim, result.scenario.n
     if snapshots is None:  # many agents: start and end only, or the snapshots hide the paths
@@ -728,7 +771,7 @@ def _paths(result, ax=None, snapshots=None, view=None, legend=True) -> Figure:
             raise ValueError("ax: paths draws on one Axes; pass one, or leave ax out")
         fig, owned, axes = _root(ax.figure), False, [ax]
     elif view == "all":
-        fig = Figure(figsize=(16.0, 5.4), layout="constrained")
+        fig = Figure(figsize=_all_figsize(result), layout="constrained")
         grid = fig.add_gridspec(1, 3, width_ratios=(1.15, 1.0, 1.0))
         axes = [
             fig.add_subplot(grid[0], projection="3d"),
@@ -753,16 +796,57 @@ def _paths(result, ax=None, snapshots=None, view=None, legend=True) -> Figure:
         handles = _draw_plane(a, result, _VIEWS[v], snapshots)
         if d == 3:
             a.set_title(f"{v[0]}–{v[1]} projection", fontsize="medium")
+            if view == "all":  # the panel shrinks to the data, not the data to the panel
+                a.set_aspect("equal", adjustable="box")
     if not planes:  # the 3-D view alone: its own legend entries
         handles = _event_handle(result)
     if n > _LEGEND_MAX:
         handles = [Line2D([], [], color="0.4", label=f"paths of {n} agents")] + handles
-    _agent_key(fig, axes, n, owned, handles, legend)
+    _agent_key(fig, axes, n, owned, handles, legend, below=view == "all")
     _finish(fig, axes, _title(result, "paths"), owned)
     return fig
 
 
 # -- distances (Figs 6/11) -----------------------------------------------------
+
+
+_PAIRS_MAX = 10  # pairs drawn one line each (tab10 colours, a readable legend)
+
+
+def _pair_errors(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``| ||x_i - x_j|| - h_ij |`` of one state ``x (n, d)``: ``(n, n)``, zero diagonal."""
+    diff = x[:, None, :] - x[None, :, :]
+    return np.abs(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) - h)
+
+
+def worst_pair(x: np.ndarray, h: np.ndarray) -> tuple[int, int] | None:
+    """The pair ``(i, j)``, ``i < j``, of largest ``| ||x_i - x_j|| - h_ij |`` in the state
+    ``x (n, d)``: at the final state, the pair that sets ``formation_error``. None for n < 2."""
+    n = x.shape[0]
+    if n < 2:
+        return None
+    err = np.triu(_pair_errors(x, h), 1)
+    i, j = np.unravel_index(int(np.argmax(err)), err.shape)
+    return int(i), int(j)
+
+
+def _formation_pairs(x_final: np.ndarray, h: np.ndarray) -> tuple[list[tuple[int, int]], int]:
+    """The pairs that matter: the formation's edges (:func:`formation_edges`) and the
+    worst pair at the end, at most :data:`_PAIRS_MAX`; returns them and the worst's index.
+
+    With more edges than fit, the edges of largest final error are kept; the worst pair
+    always is (it may be a diagonal, which is no edge: a pentagon's, say).
+    """
+    worst = worst_pair(x_final, h)
+    if worst is None:
+        return [], -1
+    err = _pair_errors(x_final, h)
+    edges = [(int(i), int(j)) for i, j in formation_edges(h)]
+    others = [e for e in edges if e != worst]
+    if len(others) > _PAIRS_MAX - 1:
+        others = sorted(others, key=lambda e: -err[e])[: _PAIRS_MAX - 1]
+    out = sorted({*others, worst})
+    return out, out.index(worst)
 
 
 def _pairs(n: int, pairs) -> list[tuple[int, int]]:
@@ -779,7 +863,8 @@ def _pairs(n: int, pairs) -> list[tuple[int, int]]:
                 )
             return [(i, j) for i in range(n) for j in range(i + 1, n)]
         raise ValueError(
-            f"pairs: ({pairs!r}) must be 'consecutive', 'all' or a list of (i, j) pairs (from 0)"
+            f"pairs: ({pairs!r}) must be 'formation', 'consecutive', 'all' or a list of "
+            "(i, j) pairs (from 0)"
         )
     out = [(int(i), int(j)) for i, j in pairs]
     for i, j in out:
@@ -792,11 +877,15 @@ def _pair_label(i: int, j: int) -> str:
     return f"‖x{i} − x{j}‖"
 
 
-def _distances(result, ax=None, pairs="consecutive", legend=True) -> Figure:
+def _distances(result, ax=None, pairs="formation", legend=True) -> Figure:
     sc = result.scenario
     t, x = _with_event(result, "x")
     h = sc.formation.distances
-    pl = _pairs(sc.n, pairs)
+    worst = -1
+    if isinstance(pairs, str) and pairs == "formation":
+        pl, worst = _formation_pairs(x[-1], h)
+    else:
+        pl = _pairs(sc.n, pairs)
     fig, axes, owned = _axes(ax, 2, figsize=(8.0, 6.4))
     top, bottom = axes
     if not pl:
@@ -810,12 +899,15 @@ def _distances(result, ax=None, pairs="consecutive", legend=True) -> Figure:
     tiny = 1e-12
     many = len(pl) > 10
     errors = []
-    for c, (i, j) in zip(colors, pl, strict=True):
+    for k, (c, (i, j)) in enumerate(zip(colors, pl, strict=True)):
         dist = np.linalg.norm(x[idx, i] - x[idx, j], axis=-1)
-        top.plot(t[idx], dist, color=c, linewidth=lw, label=_pair_label(i, j))
+        label, width = _pair_label(i, j), lw
+        if k == worst:  # the pair that sets formation_error: named, and drawn thicker
+            label, width = f"{label}: worst at the end\n(sets formation_error)", 2.6 * lw
+        top.plot(t[idx], dist, color=c, linewidth=width, label=label, zorder=3 if k == worst else 2)
         errors.append(np.maximum(np.abs(dist - h[i, j]), tiny))
         if not many:
-            bottom.plot(t[idx], errors[-1], color=c, linewidth=lw)
+            bottom.plot(t[idx], errors[-1], color=c, linewidth=width, zorder=3 if k == worst else 2)
     if many:  # hundreds of crossing lines say nothing; their envelope does
         errors = np.array(errors)
         bottom.plot(t[idx], errors.max(axis=0), color="k", linewidth=1.3, label="max over pairs")
@@ -860,7 +952,13 @@ def _distances(result, ax=None, pairs="consecutive", legend=True) -> Figure:
             lines = top.get_lines()[: len(pl)]
             handles = lines + handles
         else:
-            handles = [Line2D([], [], color="0.4", label=f"{len(pl)} pairs (i, i+1)")] + handles
+            what = "(i, i+1)" if pairs == "consecutive" else "drawn"
+            handles = [Line2D([], [], color="0.4", label=f"{len(pl)} pairs {what}")] + handles
+        edges = {(int(i), int(j)) for i, j in formation_edges(h)}
+        drawn = len(edges.intersection(pl))
+        if worst >= 0 and drawn < len(edges):  # capped: say which edges are drawn
+            note = f"{drawn} of {len(edges)} edges:\nthose of largest final error"
+            handles.append(Line2D([], [], color="none", label=note))
         if owned:
             fig.legend(handles=handles, loc="outside right upper", fontsize="small", frameon=False)
         else:
