@@ -374,3 +374,50 @@ def test_gif_size_fps_and_trail_reach_the_gif(tmp_path, capsys):
         im.seek(im.n_frames - 1)
         last = np.asarray(im.convert("RGB"))
     assert last.shape == (400, 800, 3)
+
+
+# -- small things ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["paper-b", "octahedron-3d", "swarm-24", "saturated-crossing"])
+def test_resolved_toml_writes_rows_and_round_trips(name, tmp_path):
+    """Reproducer: the resolved scenario.toml printed one number per line."""
+    from formsim.scenario import scenario_from_dict
+
+    sc = load_scenario(name)
+    text = sc.to_toml()
+    lines = text.splitlines()
+    assert not [ln for ln in lines if ln.strip().rstrip(",").replace(".", "").isdigit()]
+    n = sc.n
+    start = next(k for k, ln in enumerate(lines) if ln.startswith("positions = [["))
+    assert all(ln.endswith(("],", "]]")) for ln in lines[start : start + n])
+    assert lines[start + n - 1].endswith("]]")
+    path = tmp_path / "s.toml"
+    path.write_bytes(text.encode("utf-8"))
+    again = load_scenario(str(path))
+    assert again.to_toml() == text
+    assert again.to_dict() == sc.to_dict()
+    assert scenario_from_dict(tomllib.loads(text)).to_dict() == sc.to_dict()
+
+
+def test_best_description_joins_two_sentences():
+    """Reproducer: "... without a full stop Tuned by formsim tune ..."."""
+    from types import SimpleNamespace
+
+    from formsim.studies.tune.outputs import best_description
+
+    base = load_scenario("paper-a")
+    for desc, joined in [
+        ("A square of four agents", "A square of four agents. Tuned by"),
+        ("Ends with a stop.", "Ends with a stop. Tuned by"),
+        ("", "Tuned by"),
+    ]:
+        problem = SimpleNamespace(
+            scenario=SimpleNamespace(description=desc, name=base.name),
+            samples=None,
+            objective_label="convergence_time",
+        )
+        best = SimpleNamespace(params={"protocol.a": 2.0}, attrs={"runs": 1, "converged": 1})
+        best.number, best.value = 3, 1.5
+        text = best_description(problem, best, "study")
+        assert text.startswith(joined), text

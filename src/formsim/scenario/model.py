@@ -241,10 +241,67 @@ class Scenario:
         return d
 
     def to_toml(self) -> str:
-        """TOML text that :func:`load_scenario` reads back to an identical scenario."""
+        """TOML text that :func:`load_scenario` reads back to an identical scenario.
+
+        Arrays of numbers are written as a human would: a vector on one line
+        (``center = [12.0, 2.6]``), a matrix one row per line, aligned
+        (``adjacency = [[0, 1],`` / ``             [1, 0]]``), not one number per line
+        as :func:`tomli_w.dumps` writes them. Each number is written as tomli_w writes
+        it (``str``: the shortest text that reads back to the same float).
+        """
+        import re
+        import uuid
+
         import tomli_w
 
-        return tomli_w.dumps(self.to_dict())
+        def scalar(v) -> bool:
+            return isinstance(v, int | float)  # bool is an int: written true/false below
+
+        def text(v) -> str:
+            return ("true" if v else "false") if isinstance(v, bool) else str(v)
+
+        def row(values) -> str:
+            return "[" + ", ".join(text(v) for v in values) + "]"
+
+        arrays: dict[str, list] = {}
+        tag = uuid.uuid4().hex  # placeholders no scenario string can equal
+
+        def inline(obj) -> str:
+            return row(obj) if all(scalar(v) for v in obj) else row_of_rows(obj)
+
+        def row_of_rows(obj) -> str:
+            return "[" + ", ".join(row(r) for r in obj) + "]"
+
+        def mark(obj):
+            """Replace each vector or matrix of numbers by a placeholder string."""
+            if isinstance(obj, dict):
+                return {k: mark(v) for k, v in obj.items()}
+            if isinstance(obj, list) and obj:
+                flat = all(scalar(v) for v in obj)
+                matrix = all(isinstance(r, list) and r and all(scalar(v) for v in r) for r in obj)
+                if flat or matrix:
+                    key = f"@@{tag}-{len(arrays)}@@"
+                    arrays[key] = obj
+                    return key
+                return [mark(v) for v in obj]
+            return obj
+
+        out = []
+        for line in tomli_w.dumps(mark(self.to_dict())).splitlines(keepends=True):
+            name, sep, value = line.partition(" = ")
+            key = value.strip().strip('"')
+            if sep and key in arrays:
+                obj = arrays[key]
+                if all(scalar(v) for v in obj):
+                    value = row(obj)
+                else:
+                    pad = "\n" + " " * (len(name) + 4)
+                    value = "[" + ("," + pad).join(row(r) for r in obj) + "]"
+                line = f"{name}{sep}{value}\n"
+            out.append(line)
+        # the rest sit inside inline tables ({ center = [12.0, 2.6], ... }): one line each
+        placeholder = re.compile(f'"(@@{tag}-\\d+@@)"')
+        return placeholder.sub(lambda m: inline(arrays[m.group(1)]), "".join(out))
 
 
 def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:

@@ -51,8 +51,11 @@ def best_description(problem: TuneProblem, best: TrialRecord, study_name: str) -
         if problem.samples
         else "from the scenario's own initial state"
     )
+    first = sc.description.strip()
+    if first and first[-1] not in ".!?":  # two sentences, not one run-on
+        first += "."
     return (
-        f"{sc.description.strip()} Tuned by formsim tune (study {study_name!r}, "
+        f"{first} Tuned by formsim tune (study {study_name!r}, "
         f"trial {best.number}): {gains}; objective {problem.objective_label} = "
         f"{best.value:.6g} {over}; converged in {best.attrs.get('converged')}/{runs} "
         "runs."
