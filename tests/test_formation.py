@@ -51,7 +51,7 @@ def test_formation_error_metric():
         ([[0, 0], [0, 0]], 2, r"entry \[0\]\[1\] is 0; desired distances must be > 0"),
         ([[0, -1], [-1, 0]], 2, r"entry \[0\]\[1\] is -1; desired distances must be > 0"),
         ([[0, 1, 1], [1, 0, 1]], 2, r"formation\.distances: must be square"),
-        ([[0, np.nan], [np.nan, 0]], 2, r"formation\.distances: entry \[0, 1\] is nan"),
+        ([[0, np.nan], [np.nan, 0]], 2, r"formation\.distances: entry \[0\]\[1\] is nan"),
     ],
 )
 def test_formation_rejects_bad_distances(h, dim, match):

@@ -173,12 +173,12 @@ BAD_VALUES = [
     (
         ["agents", "positions"],
         [[1, np.nan], [3, 4], [5, 6], [0, 0]],
-        r"agents\.positions: entry \[0, 1\] is nan; every value must be finite",
+        r"agents\.positions: entry \[0\]\[1\] is nan; every value must be finite",
     ),
     (
         ["agents", "velocities"],
         [[1, 0], [3, np.inf], [5, 6], [0, 0]],
-        r"agents\.velocities: entry \[1, 1\] is inf; every value must be finite",
+        r"agents\.velocities: entry \[1\]\[1\] is inf; every value must be finite",
     ),
     (["obstacles", 2, "radius"], np.inf, pin("obstacles[2].radius", r"\(inf\) must be finite")),
     (["protocol", "gamma"], np.nan, pin("protocol.gamma", r"\(nan\) must be finite")),
@@ -404,7 +404,7 @@ def test_scenario_toml_round_trip_generated_start_and_reference(tmp_path):
             "count": 5,
             "seed": 7,
             "positions": {"box": [[-3, -3], [3, 3]]},
-            "velocities": {"around": "formation", "noise": 0.2},
+            "velocities": {"box": [[-0.2, -0.2], [0.2, 0.2]]},
         },
         "graph": {"kind": "star", "weight": 2.0},
         "formation": {"shape": "polygon", "side": 2.0, "pairs": "graph"},
@@ -422,3 +422,48 @@ def test_scenario_toml_round_trip_generated_start_and_reference(tmp_path):
     assert np.array_equal(back.positions, sc.positions)
     assert back.formation == sc.formation and back.graph == sc.graph
     _assert_same_result(fs.simulate(sc), fs.simulate(back))
+
+
+# -- friendlier inputs (issue 12) -------------------------------------------------------
+
+
+def test_one_velocity_row_is_every_agents_velocity(paper_b, tmp_path):
+    text = builtin_text("paper-b").replace(
+        "velocities = [[0.5, 0.3], [-0.5, 0.3], [0.5, -0.3], [-0.5, -0.3]]",
+        "velocities = [1.0, 0.0]",
+    )
+    path = tmp_path / "one-row.toml"
+    path.write_text(text, encoding="utf-8")
+    assert np.array_equal(load_scenario(path).velocities, np.tile([1.0, 0.0], (4, 1)))
+    with pytest.raises(ScenarioError, match=r"agents\.velocities: one row for every agent needs 2"):
+        scenario_from_dict(with_value(paper_b, ["agents", "velocities"], [1.0, 0.0, 0.0]))
+    with pytest.raises(
+        ScenarioError,
+        match=r"^agents\.positions: expected a list of equal-length rows, one row per",
+    ):
+        scenario_from_dict(with_value(paper_b, ["agents", "positions"], [1.0, 0.0]))
+
+
+@pytest.mark.parametrize(
+    "formation, n, dim",
+    [
+        ({"distances": square_h().tolist()}, 4, 2),
+        ({"template": [[0, 0], [2, 0], [1, 2]]}, 3, 2),
+        ({"shape": "octahedron", "side": 2.0}, 6, 3),
+        ({"shape": "cube"}, 8, 3),
+    ],
+    ids=["distances", "template", "octahedron", "cube"],
+)
+def test_agents_count_is_inferred_where_the_formation_fixes_it(formation, n, dim):
+    d = {
+        "name": "inferred",
+        "time": {"t_final": 1.0, "dt": 0.1},
+        "agents": {"positions": {"box": [[0.0] * dim, [9.0] * dim]}},
+        "graph": {"kind": "ring"},
+        "formation": formation,
+    }
+    sc = scenario_from_dict(d)
+    assert (sc.n, sc.dim) == (n, dim)
+    d["formation"] = {"shape": "polygon"}
+    with pytest.raises(ScenarioError, match=r"agents\.count: missing required key.*unless the"):
+        scenario_from_dict(d)

@@ -1,13 +1,14 @@
 """Exceptions and warnings raised by formsim.
 
 Every error that bad input can cause is a :class:`FormsimError`, a subclass of
-``ValueError``. Its message names the offending field and how to fix it, e.g.
+``ValueError`` (:class:`FormsimTypeError`, for an argument of the wrong type, is also a
+``TypeError``). Its message names the offending field and how to fix it, e.g.
 ``obstacles[1].detection_radius (2.0) must exceed radius (2.5)``.
 """
 
 from __future__ import annotations
 
-__all__ = ["FormsimError", "ScenarioError", "FormsimWarning"]
+__all__ = ["FormsimError", "FormsimTypeError", "ScenarioError", "FormsimWarning"]
 
 
 class FormsimError(ValueError):
@@ -33,6 +34,13 @@ class FormsimError(ValueError):
         if self.field.startswith("["):
             field = f"{prefix}{self.field}"
         return type(self)(field, self.reason)
+
+
+class FormsimTypeError(FormsimError, TypeError):
+    """An argument of the wrong type (a list for a mapping, a number for a callable).
+
+    Both a :class:`FormsimError` and a ``TypeError``, so either ``except`` catches it.
+    """
 
 
 class ScenarioError(FormsimError):

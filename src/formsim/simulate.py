@@ -7,20 +7,37 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .backends import compile_count, select_backend
-from .checks import integer
+from .backends import BACKENDS, compile_count, select_backend
+from .checks import describe, integer, real_array
 from .dynamics import ClosedLoop
-from .errors import FormsimError
+from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
 from .integrate.driver import output_grid
 from .metrics import compute_metrics
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
+from .scenario.budget import check_memory, check_work, output_samples
 
 __all__ = ["simulate", "simulate_batch"]
 
 _TIME_OPTIONS = ("t_final", "dt", "method", "rtol", "atol", "max_steps")
+
+
+def _check_scenario(scenario) -> None:
+    if not isinstance(scenario, Scenario):
+        raise FormsimTypeError(
+            "scenario",
+            f"expected a formsim.Scenario, got {type(scenario).__name__}; "
+            "load one with formsim.load_scenario",
+        )
+
+
+def _check_backend(backend) -> None:
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise FormsimError(
+            "backend", f"({describe(backend)}) must be one of {', '.join(map(repr, BACKENDS))}"
+        )
 
 
 def _time_options(scenario: Scenario, options: dict) -> Scenario:
@@ -66,8 +83,15 @@ def simulate(
         After an event the arrays hold the samples strictly before it and
         ``result.event`` holds the event state. Nothing stored is NaN or inf.
     """
+    _check_scenario(scenario)
+    _check_backend(backend)
+    if progress is not None and not callable(progress):
+        raise FormsimTypeError(
+            "progress", f"expected a callable progress(t) or None, got {describe(progress)}"
+        )
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
+    check_work(scenario, engine)
     tc = scenario.time
     loop = ClosedLoop(scenario)
     t_eval = output_grid(tc.t_final, tc.dt)
@@ -211,8 +235,8 @@ def simulate_batch(
     BatchResult
         Equal, run by run, to looped :func:`simulate` calls.
     """
-    from .checks import real_array
-
+    _check_scenario(scenario)
+    _check_backend(backend)
     x0 = real_array("x0", x0, ndim=3)
     v0 = real_array("v0", v0, ndim=3)
     shape = (scenario.n, scenario.dim)
@@ -222,11 +246,28 @@ def simulate_batch(
             f"x0 and v0 must both have shape (B, {shape[0]}, {shape[1]}); "
             f"got {x0.shape} and {v0.shape}",
         )
-    if store not in ("final", "trajectory"):
-        raise FormsimError("store", f"({store!r}) must be 'final' or 'trajectory'")
+    if x0.shape[0] == 0:
+        raise FormsimError("x0", "the batch is empty (B = 0); give at least one initial state")
+    if not isinstance(store, str) or store not in ("final", "trajectory"):
+        raise FormsimError("store", f"({describe(store)}) must be 'final' or 'trajectory'")
     every = integer("every", every, minimum=1)
+    block = integer("block", block, minimum=1)
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
+    check_work(scenario, engine)
+    if engine == "numba":
+        # The compiled batch keeps the full trajectories of `block` runs at once.
+        tc = scenario.time
+        samples = output_samples(tc.t_final, tc.dt)
+        check_memory(
+            scenario.n,
+            scenario.dim,
+            samples,
+            len(scenario.obstacles),
+            tc.method,
+            extra=16.0 * min(block, x0.shape[0]) * samples * scenario.n * scenario.dim,
+            extra_key="block",
+        )
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)

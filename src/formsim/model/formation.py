@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..checks import real_array, real_scalar, square_matrix
+from ..checks import COORDINATE_LIMIT, bounded, integer, real_array, real_scalar, square_matrix
 from ..errors import FormsimError
 
 __all__ = ["Formation"]
 
 SHAPES = ("polygon", "line", "grid", "wedge", "tetrahedron", "octahedron", "cube")
+#: The solid shapes and the number of agents each fixes (they need 3-D agents).
+SOLIDS = {"tetrahedron": 4, "octahedron": 6, "cube": 8}
 
 
 class Formation:
@@ -43,8 +45,12 @@ class Formation:
     ):
         h = square_matrix(field, distances)
         n = h.shape[0]
+        if n < 1:
+            raise FormsimError(field, "needs at least one agent")
         if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1:
             raise FormsimError("dim", f"({dim!r}) must be a positive integer")
+        rel_tol = real_scalar("rel_tol", rel_tol, positive=True)
+        bounded(field, h)
         diag = np.flatnonzero(np.diag(h))
         if len(diag):
             i = diag[0]
@@ -79,6 +85,7 @@ class Formation:
         p = real_array(field, points, ndim=2)
         if p.shape[0] < 1 or p.shape[1] < 1:
             raise FormsimError(field, f"needs at least one point of dimension >= 1, got {p.shape}")
+        bounded(field, p, COORDINATE_LIMIT / 2)
         h = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1))
         close = np.argwhere(np.triu(h <= 1e-12 * max(1.0, h.max()), 1))
         if len(close):
@@ -112,6 +119,7 @@ class Formation:
         ``dim`` pads 2-D shapes with zeros for use in 3-D.
         """
         pts = shape_points(name, n, side=side, columns=columns, angle=angle)
+        dim = integer("dim", dim, minimum=1)
         if dim < pts.shape[1]:
             raise FormsimError("formation.shape", f"{name!r} needs dim >= {pts.shape[1]}")
         pts = np.pad(pts, ((0, 0), (0, dim - pts.shape[1])))
@@ -153,8 +161,16 @@ def _embed(h: np.ndarray, dim: int, rel_tol: float, field: str) -> np.ndarray:
     if n == 1:
         return np.zeros((1, dim))
     j = np.eye(n) - 1.0 / n
+    # h is bounded by COORDINATE_LIMIT (checked above), so h**2 and g are finite.
     g = -0.5 * j @ (h**2) @ j
-    w, q = np.linalg.eigh(g)
+    try:
+        w, q = np.linalg.eigh(g)
+    except np.linalg.LinAlgError:
+        raise FormsimError(
+            field,
+            "the realisability test (classical MDS) did not converge; check the entries, or "
+            "give formation.template points instead",
+        ) from None
     w, q = w[::-1], q[:, ::-1]
     scale = max(w[0], np.finfo(float).tiny)
     tol = rel_tol * scale
@@ -204,9 +220,8 @@ def shape_points(
     side = real_scalar("formation.side", side, positive=True)
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise FormsimError(field, f"agent count ({n!r}) must be a positive integer")
-    solids = {"tetrahedron": 4, "octahedron": 6, "cube": 8}
-    if name in solids and n != solids[name]:
-        raise FormsimError(field, f"a {name} has {solids[name]} agents, not {n}")
+    if name in SOLIDS and n != SOLIDS[name]:
+        raise FormsimError(field, f"a {name} has {SOLIDS[name]} agents, not {n}")
     if name == "polygon":
         if n < 3:
             raise FormsimError(field, f"a polygon needs at least 3 agents, got {n}")

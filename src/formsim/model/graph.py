@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from ..checks import square_matrix
-from ..errors import FormsimError, FormsimWarning
+from ..checks import describe, integer, real_scalar, square_matrix
+from ..errors import FormsimError, FormsimTypeError, FormsimWarning
 
 __all__ = ["Graph"]
 
@@ -78,13 +78,18 @@ class Graph:
 
         Agents are numbered from 0.
         """
+        n = integer("n", n, minimum=1)
+        if isinstance(edges, str | bytes | dict) or not isinstance(edges, Iterable):
+            raise FormsimTypeError(
+                field, f"must be a list of [from, to(, weight)], got {describe(edges)}"
+            )
         a = np.zeros((n, n))
         for k, e in enumerate(edges):
-            e = tuple(e)
-            if len(e) not in (2, 3):
+            if not isinstance(e, list | tuple | np.ndarray) or len(e) not in (2, 3):
                 raise FormsimError(f"{field}[{k}]", "each edge is [from, to] or [from, to, weight]")
+            e = tuple(e)
             src, dst = e[0], e[1]
-            w = e[2] if len(e) == 3 else 1.0
+            w = real_scalar(f"{field}[{k}] weight", e[2]) if len(e) == 3 else 1.0
             for name, node in (("from", src), ("to", dst)):
                 if isinstance(node, bool) or not isinstance(node, int | np.integer):
                     raise FormsimError(f"{field}[{k}]", f"'{name}' ({node!r}) must be an integer")
@@ -101,7 +106,18 @@ class Graph:
         """
         import networkx as nx
 
-        nodes = sorted(g.nodes)
+        if not isinstance(g, nx.Graph):
+            raise FormsimTypeError("graph", f"expected a networkx graph, got {type(g).__name__}")
+        if not isinstance(weight, str):
+            raise FormsimTypeError(
+                "weight", f"expected an edge attribute name, got {describe(weight)}"
+            )
+        try:
+            nodes = sorted(g.nodes)
+        except TypeError:
+            raise FormsimError(
+                "graph", "node labels must be sortable (all numbers or all strings)"
+            ) from None
         # nx gives A[u, v] for edge u -> v; formsim wants a[v, u].
         a = nx.to_numpy_array(g, nodelist=nodes, weight=weight).T
         return cls(a, field="graph", warn=warn)
@@ -114,10 +130,13 @@ class Graph:
         ``undirected-ring``; ``complete``; ``path``: i receives from i-1, rooted
         at agent 0; ``star``: every agent receives from agent 0.
         """
-        if name not in KINDS:
-            raise FormsimError("graph.kind", f"unknown kind {name!r}; choose one of {KINDS}")
+        if not isinstance(name, str) or name not in KINDS:
+            raise FormsimError(
+                "graph.kind", f"unknown kind {describe(name)}; choose one of {KINDS}"
+            )
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
             raise FormsimError("graph.kind", f"agent count ({n!r}) must be a positive integer")
+        weight = real_scalar("graph.weight", weight, positive=True)
         a = np.zeros((n, n))
         idx = np.arange(n)
         if n > 1:

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..checks import real_array, real_scalar
+from ..checks import bounded, real_array, real_scalar
 from ..errors import FormsimError
 
 __all__ = ["Obstacle", "ObstacleField"]
@@ -31,8 +31,10 @@ class Obstacle:
         c = real_array(f"{field}.center", center, ndim=1)
         if c.size < 1:
             raise FormsimError(f"{field}.center", "must have at least one coordinate")
+        bounded(f"{field}.center", c)
         r = real_scalar(f"{field}.radius", radius, positive=True)
         big_r = real_scalar(f"{field}.detection_radius", detection_radius, positive=True)
+        bounded(f"{field}.detection_radius", np.array(big_r))
         if not big_r > r:
             raise FormsimError(
                 f"{field}.detection_radius", f"({big_r!r}) must exceed radius ({r!r})"

@@ -96,8 +96,19 @@ class UserKernel(Kernel):
     """
 
     def __init__(self, value: Callable, ds: Callable, name: str = "user"):
-        if not callable(value) or not callable(ds):
-            raise TypeError("UserKernel needs two callables, value(s, h) and ds(s, h)")
+        from ..errors import FormsimTypeError
+
+        for label, fn in (("value", value), ("ds", ds)):
+            if not callable(fn):
+                raise FormsimTypeError(
+                    f"UserKernel.{label}",
+                    f"UserKernel needs two callables, value(s, h) and ds(s, h); "
+                    f"{label} is not callable (got {type(fn).__name__})",
+                )
+        if not isinstance(name, str):
+            raise FormsimTypeError(
+                "UserKernel.name", f"expected a string, got {type(name).__name__}"
+            )
         self._value, self._ds, self.name = value, ds, name
 
     def value(self, s, h):

@@ -8,26 +8,30 @@ the key path and the fix. Files and built-ins are read by :mod:`formsim.scenario
 from __future__ import annotations
 
 import copy
+import difflib
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from ..checks import real_array
+from ..checks import bounded, describe, real_array
 from ..errors import FormsimError, ScenarioError
-from ..model.formation import SHAPES, Formation, shape_points
+from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
 from ..model.obstacles import Obstacle
-from ..model.potentials import KERNELS
+from ..model.potentials import KERNELS, Kernel
 from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
+from . import budget
 from .schema import (
     GENERATOR_KEYS,
     SCHEMA,
+    VELOCITY_GENERATOR_KEYS,
     _integer,
     _number,
     _require,
     _string,
     check_keys,
+    nesting_depth,
     unknown_key,
 )
 
@@ -42,6 +46,18 @@ __all__ = [
 ]
 
 METHOD_NAMES = ("rk4", "dopri5")
+#: The scipy ``OdeSolver`` classes a scenario may name as ``"scipy:<name>"``: each takes
+#: ``rtol``, ``atol`` and ``max_step`` (``OdeSolver`` itself, also a subclass of itself,
+#: takes none of them).
+SCIPY_METHODS = ("RK45", "RK23", "DOP853", "Radau", "BDF", "LSODA")
+#: Deepest nesting of lists and tables in scenario data: sections, then a table of
+#: generator keys or an array of tables, then rows of numbers.
+MAX_DEPTH = 6
+#: The largest ``||∇U_k(x_i)||`` of eq. (14) allowed at the start, m/s^2. Beyond it an
+#: agent starts inside the barrier's numerical range: ``δ² - r²`` is then so small that
+#: the adaptive step needed to follow the barrier collapses (paper-b's first obstacle
+#: reaches 1e15 at δ = r (1 + 2.3e-5)).
+START_GRADIENT_LIMIT = 1e15
 
 
 @dataclass(frozen=True)
@@ -150,6 +166,11 @@ class Scenario:
     velocity_tolerance: float = 0.05
     description: str = ""
 
+    def __post_init__(self):
+        # Built directly (not by scenario_from_dict), a Scenario still gets its parts'
+        # types and shapes checked, so a wrong argument fails here, by name.
+        _check_parts(self)
+
     @property
     def n(self) -> int:
         return self.positions.shape[0]
@@ -172,7 +193,17 @@ class Scenario:
                     name,
                     f"must have shape {self.n} x {self.dim}, got {arr.shape[0]} x {arr.shape[1]}",
                 )
-        check_start(x, self.obstacles, self.collision_distance)
+        bounded("agents.positions", x)
+        bounded("agents.velocities", v)
+        check_start(
+            x,
+            self.obstacles,
+            self.collision_distance,
+            self.protocol,
+            self.formation,
+            self.graph.adjacency,
+            self.pairs,
+        )
         x.setflags(write=False)
         v.setflags(write=False)
         return replace(self, positions=x, velocities=v)
@@ -186,12 +217,29 @@ class Scenario:
         d["protocol"]["name"] = name
         for key, table in options.items():
             key = key.replace("_", "-")
+            if key not in PROTOCOL_OPTIONS:
+                raise unknown_key(key, PROTOCOL_OPTIONS, "protocol.")
+            if not isinstance(table, dict):
+                raise ScenarioError(
+                    f"protocol.{key}",
+                    f"expected a table of options such as {{'k_p': 1.0}}, got {describe(table)}",
+                )
             d["protocol"][key] = {**d["protocol"].get(key, {}), **table}
         return scenario_from_dict(d)
 
     def with_time(self, **changes) -> Scenario:
-        """A copy with ``[time]`` fields replaced, e.g. ``with_time(rtol=1e-10)``."""
-        return replace(self, time=_time_from_dict({**self.time.__dict__, **changes}, ""))
+        """A copy with ``[time]`` fields replaced, e.g. ``with_time(rtol=1e-10)``.
+
+        Validated like a file's ``[time]`` (unknown keys, types, the scipy methods), and
+        against the memory and work budgets (:mod:`formsim.scenario.budget`).
+        """
+        time = _time_from_dict({**self.time.__dict__, **changes}, "")
+        key = "agents.count"
+        samples = budget.output_samples(time.t_final, time.dt)
+        budget.check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
+        out = replace(self, time=time)
+        budget.check_work(out, n_key=key)
+        return out
 
     def to_dict(self) -> dict:
         """The scenario as plain data in the TOML schema, fully resolved."""
@@ -247,8 +295,60 @@ class Scenario:
         return tomli_w.dumps(self.to_dict())
 
 
+def _check_parts(sc: Scenario) -> None:
+    """Types and shapes of a :class:`Scenario`'s fields (values are checked on loading)."""
+    kinds = {
+        "name": str,
+        "description": str,
+        "time": TimeConfig,
+        "graph": Graph,
+        "formation": Formation,
+        "protocol": ProtocolConfig,
+        "actuator": Actuator,
+        "obstacles": tuple,
+    }
+    for key, cls in kinds.items():
+        value = getattr(sc, key)
+        if not isinstance(value, cls):
+            raise ScenarioError(
+                key,
+                f"expected a {cls.__name__}, got {type(value).__name__}; "
+                "build scenarios with load_scenario or scenario_from_dict",
+            )
+    for key in ("positions", "velocities"):
+        arr = getattr(sc, key)
+        if not (isinstance(arr, np.ndarray) and arr.ndim == 2 and arr.dtype == float):
+            raise ScenarioError(f"agents.{key}", "expected a float array of shape (n, d)")
+    if sc.velocities.shape != sc.positions.shape or sc.positions.shape[0] < 1:
+        raise ScenarioError(
+            "agents.velocities",
+            f"has shape {sc.velocities.shape}, unlike agents.positions {sc.positions.shape}",
+        )
+    n, d = sc.positions.shape
+    if sc.graph.n != n:
+        raise ScenarioError("graph", f"has {sc.graph.n} agents, not {n}")
+    if sc.formation.n != n or sc.formation.dim != d:
+        raise ScenarioError(
+            "formation", f"is for {sc.formation.n} agents in {sc.formation.dim}-D, not {n} in {d}-D"
+        )
+    if sc.pairs not in ("all", "graph"):
+        raise ScenarioError("formation.pairs", f"({sc.pairs!r}) must be 'all' or 'graph'")
+    for k, ob in enumerate(sc.obstacles):
+        if not isinstance(ob, Obstacle) or ob.dim != d:
+            raise ScenarioError(f"obstacles[{k}]", f"expected an Obstacle in {d}-D")
+    if sc.reference is not None and not isinstance(sc.reference, Reference):
+        raise ScenarioError("reference", f"expected a Reference, got {type(sc.reference).__name__}")
+    for key in ("collision_distance", "formation_tolerance", "velocity_tolerance"):
+        value = getattr(sc, key)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+            raise ScenarioError(key, f"expected a non-negative number, got {describe(value)}")
+
+
 def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:
     w = where or "time"
+    for key in t:
+        if key not in SCHEMA["time"]:
+            raise unknown_key(key, SCHEMA["time"], f"{w}.")
     t_final = _number(t, "t_final", w, positive=True)
     dt = _number(t, "dt", w, positive=True)
     if dt > t_final:
@@ -259,86 +359,164 @@ def _time_from_dict(t: dict, where: str = "time") -> TimeConfig:
     ):
         raise ScenarioError(
             f"{w}.method",
-            f"unknown method {method!r}; use 'rk4', 'dopri5' "
+            f"unknown method {describe(method)}; use 'rk4', 'dopri5' "
             "or 'scipy:<name>' such as 'scipy:DOP853'",
         )
-    if method.startswith("scipy:"):
-        import scipy.integrate
-
-        cls = getattr(scipy.integrate, method[6:], None)
-        if not (isinstance(cls, type) and issubclass(cls, scipy.integrate.OdeSolver)):
-            raise ScenarioError(
-                f"{w}.method",
-                f"scipy has no solver {method[6:]!r}; use RK45, RK23, DOP853, Radau, BDF or LSODA",
-            )
+    if method.startswith("scipy:") and method[6:] not in SCIPY_METHODS:
+        near = difflib.get_close_matches(method[6:], SCIPY_METHODS, n=1, cutoff=0.5)
+        hint = f"did you mean 'scipy:{near[0]}'? " if near else ""
+        raise ScenarioError(
+            f"{w}.method",
+            f"scipy has no solver {method[6:]!r} that formsim can run; {hint}"
+            f"use one of {', '.join(SCIPY_METHODS)}",
+        )
     rtol = _number(t, "rtol", w, 1e-8, positive=True)
     atol = _number(t, "atol", w, 1e-8, positive=True)
     max_steps = _integer(t, "max_steps", w, 10_000_000, minimum=1)
     return TimeConfig(t_final, dt, method, rtol, atol, max_steps)
 
 
-def _dims(agents: dict, formation: dict) -> tuple[int, int]:
-    """The agent count and dimension implied by ``[agents]`` (and the formation)."""
+def _dims(agents: dict, formation: dict) -> tuple[int, int, str]:
+    """The agent count and dimension implied by ``[agents]`` and the formation.
+
+    Returns ``(n, dim, key)``, ``key`` being the key that fixed ``n`` (for messages).
+    Explicit rows fix both; ``count`` and ``dim``, if also given, must agree with them.
+    Otherwise ``n`` is ``count``, or what the formation fixes (the rows of ``distances``
+    or ``template``, or a solid ``shape``), and ``dim`` is ``dim``, or the box's columns,
+    the template's, 3 for a solid, else 2.
+    """
     pos = agents.get("positions")
+    count = _integer(agents, "count", "agents", minimum=1) if "count" in agents else None
+    dim = _integer(agents, "dim", "agents", minimum=1) if "dim" in agents else None
     if isinstance(pos, list):
+        if pos and not any(isinstance(row, list | tuple) for row in pos):
+            raise ScenarioError(
+                "agents.positions",
+                "expected a list of equal-length rows, one row per agent; "
+                "for a single agent write [[x, y...]]",
+            )
         arr = real_array("agents.positions", pos, ndim=2)
         if arr.shape[0] < 1 or arr.shape[1] < 1:
             raise ScenarioError("agents.positions", "needs at least one agent with coordinates")
-        if "count" in agents and agents["count"] != arr.shape[0]:
+        n, d = arr.shape
+        if count is not None and count != n:
             raise ScenarioError(
                 "agents.count",
-                f"({agents['count']}) disagrees with the "
-                f"{arr.shape[0]} rows of agents.positions; remove one",
+                f"({describe(count)}) disagrees with the {n} rows of agents.positions; "
+                "remove agents.count",
             )
-        return arr.shape[0], arr.shape[1]
-    if pos is None and "count" not in agents:
+        if dim is not None and dim != d:
+            raise ScenarioError(
+                "agents.dim",
+                f"({describe(dim)}) disagrees with the {d} columns of agents.positions; "
+                "remove agents.dim",
+            )
+        return n, d, "agents.positions"
+    if pos is None and count is None:
         raise ScenarioError(
             "agents.positions",
             "missing required key (or give agents.count "
             "and a generator: positions = { box = [[lo...], [hi...]] })",
         )
-    if "count" in agents:
-        n = _integer(agents, "count", "agents", minimum=1)
+    key = "agents.count"
+    solid = formation.get("shape") if formation.get("shape") in SOLIDS else None
+    if count is not None:
+        n = count
+    elif "distances" in formation:
+        n, key = (
+            real_array("formation.distances", formation["distances"], ndim=2).shape[0],
+            ("formation.distances"),
+        )
     elif "template" in formation:
-        n = len(formation["template"])
+        n, key = (
+            real_array("formation.template", formation["template"], ndim=2).shape[0],
+            ("formation.template"),
+        )
+    elif solid is not None:
+        n, key = SOLIDS[solid], "formation.shape"
     else:
         raise ScenarioError(
-            "agents.count", "missing required key: a generated start needs the number of agents"
+            "agents.count",
+            "missing required key: a generated start needs the number of agents, unless "
+            "the formation fixes it (distances, template, or a solid shape)",
         )
-    dim = _integer(agents, "dim", "agents", 0, minimum=1) if "dim" in agents else 0
-    if not dim:
+    if n < 1:
+        raise ScenarioError(key, "needs at least one agent")
+    if dim is None:
         if isinstance(pos, dict) and "box" in pos:
-            box = real_array("agents.positions.box", pos["box"], ndim=2)
-            dim = box.shape[1]
+            dim = real_array("agents.positions.box", pos["box"], ndim=2).shape[1]
         elif "template" in formation:
             dim = real_array("formation.template", formation["template"], ndim=2).shape[1]
+        elif solid is not None:
+            dim = 3
         else:
             dim = 2
-    return n, dim
+    if dim < 1:
+        raise ScenarioError("agents.positions.box", "needs at least one coordinate")
+    return n, dim, key
 
 
 def _generate(
     spec, n: int, dim: int, rng: np.random.Generator, formation: Formation, where: str
 ) -> np.ndarray:
-    """Initial positions or velocities: explicit rows, or a seeded generator table."""
+    """Initial positions or velocities: explicit rows, or a seeded generator table.
+
+    ``where`` is ``"agents.positions"`` or ``"agents.velocities"``; each has its own
+    generators (:data:`~formsim.scenario.schema.GENERATOR_KEYS` and
+    :data:`~formsim.scenario.schema.VELOCITY_GENERATOR_KEYS`). Velocities may also be
+    one row, ``[vx, vy]``, which every agent starts with.
+    """
+    velocities = where == "agents.velocities"
+    keys = VELOCITY_GENERATOR_KEYS if velocities else GENERATOR_KEYS
     if isinstance(spec, list):
+        flat = bool(spec) and not any(isinstance(row, list | tuple) for row in spec)
+        if velocities and flat:
+            row = real_array(where, spec, ndim=1)
+            if row.size != dim:
+                raise ScenarioError(
+                    where,
+                    f"one row for every agent needs {dim} components ({dim}-D agents), "
+                    f"got {row.size}",
+                )
+            return np.tile(row, (n, 1))
+        if flat:
+            raise ScenarioError(
+                where,
+                "expected a list of equal-length rows, one row per agent; "
+                "for a single agent write [[x, y...]]",
+            )
         arr = real_array(where, spec, ndim=2)
         if arr.shape != (n, dim):
+            hint = "; or give one row, [vx, vy...], for every agent" if velocities else ""
             raise ScenarioError(
                 where,
                 f"must have shape {n} x {dim} ({n} agents in {dim}-D), "
-                f"got {arr.shape[0]} x {arr.shape[1]}",
+                f"got {arr.shape[0]} x {arr.shape[1]}{hint}",
             )
         return arr
     if not isinstance(spec, dict):
-        raise ScenarioError(
-            where,
-            "must be a list of rows, or a generator table such as { box = [[lo...], [hi...]] }",
+        shapes = (
+            "a list of rows, one row for all agents, or a box such as { box = [[lo...], [hi...]] }"
+            if velocities
+            else "a list of rows, or a generator table such as { box = [[lo...], [hi...]] }"
         )
+        raise ScenarioError(where, f"must be {shapes}, got {describe(spec)}")
     for key in spec:
-        if key not in GENERATOR_KEYS:
-            raise unknown_key(key, GENERATOR_KEYS, where + ".")
+        if key not in keys:
+            if velocities and key in GENERATOR_KEYS:
+                raise ScenarioError(
+                    f"{where}.{key}",
+                    f"'{key}' is a position generator; velocities are drawn only from a "
+                    "box (uniform): { box = [[lo...], [hi...]] } in m/s, or give rows, "
+                    "or one row for all agents",
+                )
+            raise unknown_key(key, keys, where + ".")
     if "box" in spec:
+        if "around" in spec:
+            raise ScenarioError(where, "give one of 'box' or 'around', not both")
+        for key in ("noise", "center"):
+            if key in spec:
+                raise ScenarioError(f"{where}.{key}", "only applies with 'around'")
         box = real_array(f"{where}.box", spec["box"], ndim=2)
         if box.shape != (2, dim):
             raise ScenarioError(
@@ -347,6 +525,7 @@ def _generate(
             )
         if (box[1] < box[0]).any():
             raise ScenarioError(f"{where}.box", "each upper bound must be >= its lower bound")
+        bounded(f"{where}.box", box)
         return rng.uniform(box[0], box[1], size=(n, dim))
     if "around" in spec:
         if spec["around"] != "formation":
@@ -355,8 +534,14 @@ def _generate(
         center = real_array(f"{where}.center", spec.get("center", [0.0] * dim), ndim=1)
         if center.size != dim:
             raise ScenarioError(f"{where}.center", f"needs {dim} coordinates")
+        bounded(f"{where}.center", center)
         return formation.points + center + noise * rng.standard_normal((n, dim))
-    raise ScenarioError(where, "a generator table needs 'box' or 'around'")
+    raise ScenarioError(
+        where,
+        "a generator table needs "
+        + ("'box'" if velocities else "'box' or 'around'")
+        + ", e.g. { box = [[lo...], [hi...]] }",
+    )
 
 
 def _graph_from_dict(g: dict, n: int) -> Graph:
@@ -366,6 +551,12 @@ def _graph_from_dict(g: dict, n: int) -> Graph:
             "graph",
             "give exactly one of adjacency, edges or kind"
             + (f" (got {', '.join(given)})" if given else ""),
+        )
+    if "weight" in g and "kind" not in g:
+        raise ScenarioError(
+            "graph.weight",
+            f"only applies with graph.kind; with graph.{given[0]} give each edge's weight "
+            + ("in the matrix" if given[0] == "adjacency" else "as [from, to, weight]"),
         )
     try:
         if "adjacency" in g:
@@ -379,6 +570,8 @@ def _graph_from_dict(g: dict, n: int) -> Graph:
         if "edges" in g:
             if not isinstance(g["edges"], list):
                 raise ScenarioError("graph.edges", "must be a list of [from, to(, weight)]")
+            if nesting_depth(g["edges"], 2)[0] > 2:
+                raise ScenarioError("graph.edges", "each edge is [from, to] or [from, to, weight]")
             return Graph.from_edges(n, g["edges"])
         kind = _string(g, "kind", "graph", choices=KINDS)
         weight = _number(g, "weight", "graph", 1.0, positive=True)
@@ -441,6 +634,12 @@ def _protocol_from_dict(p: dict) -> ProtocolConfig:
     kernel = p.get("kernel", "log-inverse-square")
     if isinstance(kernel, str):
         kernel = _string(p, "kernel", "protocol", "log-inverse-square", choices=tuple(KERNELS))
+    elif not isinstance(kernel, Kernel):
+        raise ScenarioError(
+            "protocol.kernel",
+            f"expected a kernel name ({', '.join(KERNELS)}), got {describe(kernel)} "
+            "(from Python, a formsim.UserKernel instance is accepted too)",
+        )
     options = {}
     for proto, spec in PROTOCOL_OPTIONS.items():
         given = p.get(proto, {})
@@ -479,6 +678,13 @@ def scenario_from_dict(data: dict) -> Scenario:
 def _scenario_from_dict(data: dict) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError("", "a scenario must be a table of sections")
+    depth, path = nesting_depth(data, MAX_DEPTH)
+    if depth > MAX_DEPTH:
+        raise ScenarioError(
+            path.split("[")[0],
+            f"is nested more than {MAX_DEPTH} levels deep (at {path[:80]}); scenario data "
+            "nests sections, keys and rows of numbers, a few levels at most",
+        )
     data = copy.deepcopy(data)
     check_keys(data, SCHEMA)
     name = _string(data, "name", "")
@@ -488,7 +694,10 @@ def _scenario_from_dict(data: dict) -> Scenario:
     time = _time_from_dict(_require(data, "time", ""))
     agents = _require(data, "agents", "")
     fsec = _require(data, "formation", "")
-    n, dim = _dims(agents, fsec)
+    n, dim, n_key = _dims(agents, fsec)
+    # Before anything of size n x n (graph, formation) or T x n x d is allocated.
+    samples = budget.output_samples(time.t_final, time.dt)
+    budget.check_memory(n, dim, samples, len(data.get("obstacles", [])), time.method, n_key=n_key)
     formation = _formation_from_dict(fsec, n, dim)
     seed = _integer(agents, "seed", "agents", 0)
     rng = np.random.default_rng(seed)
@@ -497,6 +706,8 @@ def _scenario_from_dict(data: dict) -> Scenario:
     )
     vel_spec = agents.get("velocities", [[0.0] * dim for _ in range(n)])
     velocities = _generate(vel_spec, n, dim, rng, formation, "agents.velocities")
+    bounded("agents.positions", positions)
+    bounded("agents.velocities", velocities)
     graph = _graph_from_dict(_require(data, "graph", ""), n)
     pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
     protocol = _protocol_from_dict(data.get("protocol", {}))
@@ -558,10 +769,12 @@ def _scenario_from_dict(data: dict) -> Scenario:
     msec = data.get("metrics", {})
     ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
     vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
-    check_start(positions, obstacles, collision_distance)
+    check_start(
+        positions, obstacles, collision_distance, protocol, formation, graph.adjacency, pairs
+    )
     positions.setflags(write=False)
     velocities.setflags(write=False)
-    return Scenario(
+    scenario = Scenario(
         name=name,
         time=time,
         positions=positions,
@@ -578,9 +791,28 @@ def _scenario_from_dict(data: dict) -> Scenario:
         velocity_tolerance=vtol,
         description=description,
     )
+    budget.check_work(scenario, n_key=n_key)
+    return scenario
 
 
-def check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
+def check_start(
+    x: np.ndarray,
+    obstacles,
+    collision_distance: float,
+    protocol: ProtocolConfig | None = None,
+    formation: Formation | None = None,
+    adjacency: np.ndarray | None = None,
+    pairs: str = "all",
+) -> None:
+    """Refuse an initial state the run cannot start from, naming the agents.
+
+    An agent inside an obstacle (``δ <= r``), two agents at one point or within
+    ``collision_distance``; with ``protocol`` also an agent inside an obstacle barrier's
+    numerical range (``||∇U_k||`` of eq. (14) non-finite or above
+    :data:`START_GRADIENT_LIMIT`) and, with ``formation``, two agents so close that the
+    formation potential ``Θ = a φ`` of eq. (9) or its gradient overflows.
+    Pairwise quantities are computed in blocks of rows, so memory stays ``O(n)`` per row.
+    """
     for k, ob in enumerate(obstacles):
         clear = ob.clearance(x)
         i = int(np.argmin(clear))
@@ -592,24 +824,92 @@ def check_start(x: np.ndarray, obstacles, collision_distance: float) -> None:
                 f"obstacles[{k}] (distance {dist:.4g} <= radius {ob.radius:g});"
                 " move it out or shrink the obstacle",
             )
-    if x.shape[0] > 1:
-        d = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))
-        d[np.diag_indices_from(d)] = np.inf
-        i, j = np.unravel_index(np.argmin(d), d.shape)
-        if d[i, j] == 0:
-            raise ScenarioError(
-                "agents.positions",
-                f"agents {min(i, j)} and {max(i, j)} "
-                "start at the same point, where the formation potential is "
-                "infinite; move one of them",
-            )
-        if d[i, j] <= collision_distance:
-            raise ScenarioError(
-                "agents.positions",
-                f"agents {min(i, j)} and {max(i, j)} start "
-                f"{d[i, j]:.4g} apart, within events.collision_distance "
-                f"({collision_distance:g}); spread them out",
-            )
+        if protocol is not None:
+            _check_obstacle_barrier(x, k, ob, protocol.gamma)
+    n = x.shape[0]
+    if n < 2:
+        return
+    named = protocol is not None and formation is not None and isinstance(protocol.kernel, str)
+    kernel = KERNELS[protocol.kernel]() if named else None
+    rows = max(1, 2**21 // n)
+    best = (np.inf, 0, 0)
+    for lo in range(0, n, rows):
+        hi = min(n, lo + rows)
+        diff = x[lo:hi, None, :] - x[None, :, :]
+        s = np.einsum("ijk,ijk->ij", diff, diff)
+        s[np.arange(hi - lo), np.arange(lo, hi)] = np.inf
+        i, j = np.unravel_index(np.argmin(s), s.shape)
+        if s[i, j] < best[0]:
+            best = (float(s[i, j]), int(i) + lo, int(j))
+        if kernel is not None:
+            _check_formation_overflow(s, lo, kernel, protocol.a, formation, adjacency, pairs)
+    dmin, i, j = np.sqrt(best[0]), min(best[1:]), max(best[1:])
+    if dmin == 0:
+        raise ScenarioError(
+            "agents.positions",
+            f"agents {i} and {j} "
+            "start at the same point, where the formation potential is "
+            "infinite; move one of them",
+        )
+    if dmin <= collision_distance:
+        raise ScenarioError(
+            "agents.positions",
+            f"agents {i} and {j} start "
+            f"{dmin:.4g} apart, within events.collision_distance "
+            f"({collision_distance:g}); spread them out",
+        )
+
+
+def _check_obstacle_barrier(x: np.ndarray, k: int, ob: Obstacle, gamma: float) -> None:
+    """Refuse a start where ``||∇U_k(x_i)||`` (eq. 14) overflows or exceeds the limit."""
+    if gamma == 0:
+        return
+    r2, big_r2 = ob.radius**2, ob.detection_radius**2
+    q = ((x - ob.center) ** 2).sum(-1)
+    inside = q <= big_r2
+    if not inside.any():
+        return
+    with np.errstate(all="ignore"):
+        gap = q - r2
+        grad = 4 * gamma * (big_r2 - r2) * (big_r2 - q) / gap**3 * np.sqrt(q)
+        pot = gamma * ((big_r2 - r2) / gap - 1.0) ** 2
+    bad = inside & ~((grad <= START_GRADIENT_LIMIT) & np.isfinite(pot))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[np.argmax(np.nan_to_num(grad[bad], nan=np.inf))])
+        clearance = np.sqrt(q[i]) - ob.radius
+        raise ScenarioError(
+            f"agents.positions[{i}]",
+            f"agent {i} starts {clearance:.3g} m from the surface of obstacles[{k}], inside "
+            f"its barrier's numerical range: ||∇U|| of eq. (14) is {grad[i]:.3g} m/s², over "
+            f"{START_GRADIENT_LIMIT:g}; start it farther out",
+        )
+
+
+def _check_formation_overflow(
+    s: np.ndarray, lo: int, kernel: Kernel, a: float, formation: Formation, adjacency, pairs
+) -> None:
+    """Refuse rows ``lo...`` of squared distances ``s`` where ``a φ`` or its gradient overflows."""
+    h = formation.distances[lo : lo + s.shape[0]]
+    # The diagonal (inf) is not a pair; coincident agents (0) get their own message.
+    weight = np.isfinite(s) & (s > 0)
+    if pairs == "graph" and adjacency is not None:
+        weight &= adjacency[lo : lo + s.shape[0]] > 0
+    with np.errstate(all="ignore"):
+        hh = np.where(weight, h, 1.0)
+        ss = np.where(weight, s, 1.0)
+        phi = kernel.value(ss, hh)
+        grad = 2.0 * np.abs(kernel.ds(ss, hh)) * np.sqrt(ss)
+        ok = np.isfinite(phi) & np.isfinite(a * phi) & np.isfinite(grad) & np.isfinite(a * grad)
+    bad = weight & ~ok
+    if bad.any():
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        i += lo
+        raise ScenarioError(
+            "agents.positions",
+            f"agents {min(i, j)} and {max(i, j)} start {np.sqrt(s[i - lo, j]):.3g} m apart "
+            f"(h = {formation.distances[i, j]:g} m), where the formation potential of eq. (9) "
+            "or its gradient overflows; spread them out",
+        )
 
 
 def _merge(base: dict, changes: dict) -> dict:

@@ -12,7 +12,15 @@ from ..checks import integer, real_scalar
 from ..errors import ScenarioError
 from ..protocols.build import PROTOCOL_OPTIONS
 
-__all__ = ["SCHEMA", "GENERATOR_KEYS", "set_dotted", "check_keys", "unknown_key"]
+__all__ = [
+    "SCHEMA",
+    "GENERATOR_KEYS",
+    "VELOCITY_GENERATOR_KEYS",
+    "set_dotted",
+    "check_keys",
+    "unknown_key",
+    "nesting_depth",
+]
 
 # The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
 SCHEMA: dict[str, Any] = {
@@ -51,10 +59,15 @@ SCHEMA: dict[str, Any] = {
     "events": {"collision_distance": None},
     "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
 }
+#: The keys of a generator table of ``agents.positions``: a box, or around the formation.
 GENERATOR_KEYS = {"box": None, "around": None, "noise": None, "center": None}
+#: The keys of a generator table of ``agents.velocities``: a velocity distribution, so only
+#: a box (uniform); ``around`` would turn the formation's positions into velocities.
+VELOCITY_GENERATOR_KEYS = {"box": None}
 
 
 def unknown_key(key: str, valid, where: str) -> ScenarioError:
+    key = str(key)
     near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
     hint = f"did you mean '{near[0]}'?" if near else f"valid keys: {', '.join(sorted(valid))}"
     return ScenarioError(f"{where}{key}" if where else key, f"unknown key; {hint}")
@@ -78,17 +91,45 @@ def check_keys(data: dict, schema: dict, where: str = "") -> None:
 
 
 def set_dotted(data: dict, key: str, value) -> None:
-    """Set ``data[a][b][i]...`` from ``"a.b[i]..."`` (or ``a.b.i``), checking the schema."""
+    """Set ``data[a][b][i]...`` from ``"a.b[i]..."`` (or ``a.b.i``), checking the schema.
+
+    Raises
+    ------
+    ScenarioError
+        For a malformed key, an unknown key (naming the nearest valid one), an index out
+        of range, or a path that goes into a single value (``time.dt.x``: ``time.dt`` is a
+        number, not a table).
+    """
+    if not isinstance(key, str):
+        raise ScenarioError(
+            "", f"an override key must be a string such as 'time.rtol', got {key!r}"
+        )
     parts: list[str | int] = []
     for piece in key.replace("]", "").replace("[", ".").split("."):
         if piece == "":
             raise ScenarioError(key, "malformed key; write it as section.key, e.g. time.rtol")
-        parts.append(int(piece) if piece.isdigit() else piece)
+        # isascii: str.isdigit() is true for '²' too, which int() refuses.
+        parts.append(int(piece) if piece.isascii() and piece.isdigit() else piece)
     node: Any = data
     schema: Any = SCHEMA
     for i, part in enumerate(parts):
         last = i == len(parts) - 1
         where = ".".join(str(p) for p in parts[:i])
+        if schema is None:
+            if isinstance(node, dict) and not isinstance(part, int):
+                # A free-form table such as a generator: its keys are checked later.
+                if last:
+                    node[part] = value
+                else:
+                    node = node.get(part, _Missing())
+                continue
+            # The path goes on past a single value (a number, a string or an array).
+            held = None if isinstance(node, _Missing) else node
+            raise ScenarioError(
+                key,
+                f"'{where}' is {_kind_of(held)}, not a table, so it has no key {part!r}; "
+                f"set it whole, e.g. --set {where}=VALUE",
+            )
         if isinstance(part, int):
             if not isinstance(node, list) or not isinstance(schema, list):
                 raise ScenarioError(key, f"'{where}' is not an array of tables")
@@ -106,13 +147,61 @@ def set_dotted(data: dict, key: str, value) -> None:
             raise unknown_key(
                 part, schema if isinstance(schema, dict) else {}, (where + ".") if where else ""
             )
+        if not isinstance(node, dict):
+            raise ScenarioError(key, f"'{where}' is {_kind_of(node)}, not a table")
         schema = schema[part]
         if last:
             node[part] = value
+        elif schema is None:
+            node = node.get(part, _Missing())
         else:
             if part not in node:
                 node[part] = [] if isinstance(schema, list) else {}
             node = node[part]
+
+
+class _Missing:
+    """Stands for a key that the data does not hold (yet)."""
+
+
+def _kind_of(value) -> str:
+    """``"a number"``, ``"a string"``...: what a single value is, for messages."""
+    if value is None:
+        return "a single value"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, dict):
+        return "a table"
+    return "a single value"
+
+
+def nesting_depth(value, limit: int) -> tuple[int, str]:
+    """How deep ``value`` nests lists and tables, up to ``limit + 1``, and where.
+
+    Iterative, so that data nested thousands of levels deep is measured without a
+    ``RecursionError``. Returns ``(depth, path)`` with the path of the deepest entry seen.
+    """
+    stack = [(value, 0, "")]
+    deepest = (0, "")
+    while stack:
+        node, depth, path = stack.pop()
+        if depth > deepest[0]:
+            deepest = (depth, path)
+            if depth > limit:
+                return deepest
+        if isinstance(node, dict):
+            for k, v in node.items():
+                stack.append((v, depth + 1, f"{path}.{k}" if path else str(k)))
+        elif isinstance(node, list | tuple):
+            for i, v in enumerate(node):
+                stack.append((v, depth + 1, f"{path}[{i}]"))
+    return deepest
 
 
 def _require(d: dict, key: str, where: str):
