@@ -21,7 +21,7 @@ from ..model.graph import KINDS, Graph
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
 from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
-from . import budget
+from .budget import check_memory, check_work, output_samples
 from .schema import (
     GENERATOR_KEYS,
     SCHEMA,
@@ -235,10 +235,10 @@ class Scenario:
         """
         time = _time_from_dict({**self.time.__dict__, **changes}, "")
         key = "agents.count"
-        samples = budget.output_samples(time.t_final, time.dt)
-        budget.check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
+        samples = output_samples(time.t_final, time.dt)
+        check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
         out = replace(self, time=time)
-        budget.check_work(out, n_key=key)
+        check_work(out, n_key=key)
         return out
 
     def to_dict(self) -> dict:
@@ -696,8 +696,8 @@ def _scenario_from_dict(data: dict) -> Scenario:
     fsec = _require(data, "formation", "")
     n, dim, n_key = _dims(agents, fsec)
     # Before anything of size n x n (graph, formation) or T x n x d is allocated.
-    samples = budget.output_samples(time.t_final, time.dt)
-    budget.check_memory(n, dim, samples, len(data.get("obstacles", [])), time.method, n_key=n_key)
+    samples = output_samples(time.t_final, time.dt)
+    check_memory(n, dim, samples, len(data.get("obstacles", [])), time.method, n_key=n_key)
     formation = _formation_from_dict(fsec, n, dim)
     seed = _integer(agents, "seed", "agents", 0)
     rng = np.random.default_rng(seed)
@@ -791,7 +791,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
         velocity_tolerance=vtol,
         description=description,
     )
-    budget.check_work(scenario, n_key=n_key)
+    check_work(scenario, n_key=n_key)
     return scenario
 
 
