@@ -135,25 +135,21 @@ def real_array(field: str, value, ndim: int | None = None) -> np.ndarray:
     }.get(ndim, "nested lists of numbers")
     if isinstance(value, str | bytes):
         raise FormsimError(field, f"expected numbers, got {describe(value)}")
+    if isinstance(value, np.ndarray) and value.dtype.kind == "O":
+        value = value.tolist()  # entries of any type: read them as a list's
     if isinstance(value, np.ndarray):
         if value.dtype.kind not in "iuf":
-            if value.dtype.kind != "O":
-                raise FormsimError(
-                    field, f"expected numbers, got an array of dtype {value.dtype} ({want})"
-                )
-            value = value.tolist()
-        else:
-            arr = np.array(value, dtype=float)
-    if not isinstance(value, np.ndarray):
-        if not isinstance(value, list | tuple) and not isinstance(value, numbers.Real | np.bool_):
+            raise FormsimError(
+                field, f"expected numbers, got an array of dtype {value.dtype} ({want})"
+            )
+        arr = np.array(value, dtype=float)
+    else:
+        if not isinstance(value, list | tuple | numbers.Real | np.bool_):
             raise FormsimError(field, f"expected {want}, got {describe(value)}")
         shape = _shape(field, value, MAX_NESTING, (), want)
         if ndim is not None and len(shape) != ndim:
             raise FormsimError(field, f"expected {want}, got shape {shape}")
-        try:
-            arr = np.array(value, dtype=float)
-        except (TypeError, ValueError, OverflowError):  # pragma: no cover - _shape checked
-            raise FormsimError(field, f"expected {want}") from None
+        arr = np.array(value, dtype=float)  # cannot fail: _shape checked every entry
     if ndim is not None and arr.ndim != ndim:
         raise FormsimError(field, f"expected {want}, got shape {arr.shape}")
     bad = ~np.isfinite(arr)

@@ -704,8 +704,10 @@ def _scenario_from_dict(data: dict) -> Scenario:
     positions = _generate(
         _require(agents, "positions", "agents"), n, dim, rng, formation, "agents.positions"
     )
-    vel_spec = agents.get("velocities", [[0.0] * dim for _ in range(n)])
-    velocities = _generate(vel_spec, n, dim, rng, formation, "agents.velocities")
+    if "velocities" in agents:
+        velocities = _generate(agents["velocities"], n, dim, rng, formation, "agents.velocities")
+    else:
+        velocities = np.zeros((n, dim))
     bounded("agents.positions", positions)
     bounded("agents.velocities", velocities)
     graph = _graph_from_dict(_require(data, "graph", ""), n)
