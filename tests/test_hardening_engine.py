@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import formsim as fs
-from formsim import load_scenario
+from formsim import checks, load_scenario
 from formsim.backends import dense as C
 from formsim.dynamics import ClosedLoop
 from formsim.errors import FormsimError
@@ -33,10 +33,20 @@ from formsim.integrate.driver import STALL_WINDOW, output_grid
 from formsim.integrate.outcomes import Outcome
 from formsim.integrate.rk import step_floor
 from formsim.outputs.files import write_run
-from formsim.scenario import scenario_from_dict
+from formsim.scenario import budget, scenario_from_dict
+from formsim.scenario import model as scenario_model
 
 metrics = importlib.import_module("formsim.metrics")
 simulate_module = importlib.import_module("formsim.simulate")
+
+
+@pytest.fixture
+def lifted_limits(monkeypatch):
+    """Validation's start limits lifted, so that the engine meets what validation now
+    refuses (a start inside a barrier's numerical range, coordinates beyond 1e150): the
+    engine must still end such runs cleanly, as it must a state reached during a run."""
+    monkeypatch.setattr(scenario_model, "START_GRADIENT_LIMIT", np.inf)
+    monkeypatch.setattr(checks, "COORDINATE_LIMIT", np.inf)
 
 
 def _near_surface(name: str, agent: int, obstacle: int, eps: float, **overrides):
@@ -99,7 +109,7 @@ def test_step_floor_is_ten_spacings_of_the_end_time():
     ("name", "agent", "obstacle"), [("paper-b", 1, 2), ("octahedron-3d", 0, 1)]
 )
 @pytest.mark.parametrize("eps", [1e-9, 1e-13])  # 1e-15 rounds onto the surface on this axis
-def test_agent_at_the_surface_ends_at_once_as_diverged(name, agent, obstacle, eps):
+def test_agent_at_the_surface_ends_at_once_as_diverged(name, agent, obstacle, eps, lifted_limits):
     # Before: dopri5 crept at steps of 1e-33 s near t = 0 (114,000 steps for paper-b,
     # agent ejected at 3e17 m/s; the numpy path took minutes). Now the first trial steps
     # fall below ten float spacings of t_final.
@@ -114,7 +124,7 @@ def test_agent_at_the_surface_ends_at_once_as_diverged(name, agent, obstacle, ep
         _assert_finite(r)
 
 
-def test_collapse_is_the_same_in_both_engines():
+def test_collapse_is_the_same_in_both_engines(lifted_limits):
     comp, ref, loop_c, loop_n = _pair(_near_surface("paper-b", 1, 2, 1e-9))
     assert ref.status == Outcome.STEP_UNDERFLOW.status and "step size fell below" in ref.message
     _assert_same(comp, ref)
@@ -228,13 +238,13 @@ def test_overflow_of_v_at_a_stored_sample_ends_the_run_as_diverged():
         _assert_finite(r)
 
 
-def test_overflow_at_the_initial_state_is_refused():
+def test_overflow_at_the_initial_state_is_refused(lifted_limits):
     sc = load_scenario("paper-b", overrides={"agents.velocities": [[1e160, 0]] + [[0, 0]] * 3})
     with pytest.raises(FormsimError, match=r"kinetic energy of agent\(s\) \[0\].*initial state"):
         fs.simulate(sc)
 
 
-def test_far_obstacle_clearance_is_null_and_json_is_strict(tmp_path):
+def test_far_obstacle_clearance_is_null_and_json_is_strict(tmp_path, lifted_limits):
     with np.errstate(over="ignore"):  # the start check squares 1e200 too
         sc = load_scenario(
             "paper-b",
@@ -280,7 +290,7 @@ def test_chunked_packaging_and_metrics_are_bit_identical(name, monkeypatch):
     ref = fs.simulate(sc)
     n, d = sc.n, sc.dim
     for package, pair in [(1, 1), (8 * n * n * d * 7, 8 * n * d * 3)]:
-        monkeypatch.setattr(simulate_module, "PACKAGE_BUDGET", package)
+        monkeypatch.setattr(budget, "PAIR_BLOCK_BYTES", package)
         monkeypatch.setattr(metrics, "PAIR_BUDGET", pair)
         r = fs.simulate(sc)
         for key in ("t", "x", "v", "u", "u_nominal", "lyapunov"):

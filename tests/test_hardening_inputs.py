@@ -294,7 +294,7 @@ def test_a_tiny_dt_is_refused_in_validate_with_the_estimate():
     # Was: dt = 1e-7 passed validate, then the run failed allocating 5.4 GiB.
     with pytest.raises(
         ScenarioError,
-        match=r"time\.dt: the run needs about 50\d GiB \(4 agents in 2-D, 300000001 output "
+        match=r"time\.dt: the run needs about 25\d GiB \(4 agents in 2-D, 300000001 output "
         r"samples: .*\), over the memory budget of 8 GiB \(FORMSIM_MEMORY_BUDGET\); use a "
         r"larger time\.dt",
     ):
@@ -303,12 +303,18 @@ def test_a_tiny_dt_is_refused_in_validate_with_the_estimate():
     assert "over the memory budget of 8 GiB" in line
 
 
-def test_5000_agents_with_a_complete_graph_are_refused_before_allocating():
+def test_5000_agents_with_a_complete_graph_are_refused_before_allocating(monkeypatch):
     # Was: 9 s of simulation, then the metrics failed to allocate (21, 5000, 5000, 2).
+    # The packaging and the metrics now go over blocks of samples, so the pair arrays
+    # count once per block (one sample at n = 5000): the estimate is about 2.4 GiB, and a
+    # budget below it refuses the scenario before any n x n array exists.
     d = _swarm(5000, time={"t_final": 20.0, "dt": 1.0})
+    parts = memory_estimate(5000, 2, 21, 0, "dopri5")
+    assert parts["pairwise"] == 8.0 * 7 * 5000**2  # one sample per block
+    monkeypatch.setenv("FORMSIM_MEMORY_BUDGET", "2GiB")
     tracemalloc.start()
     try:
-        with pytest.raises(ScenarioError, match=r"^agents\.count: the run needs about 28\.\d GiB"):
+        with pytest.raises(ScenarioError, match=r"^agents\.count: the run needs about 2\.4\d GiB"):
             scenario_from_dict(d)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
@@ -341,8 +347,7 @@ def test_a_batch_block_over_the_budget_is_refused(monkeypatch):
 
 def test_the_memory_estimate_bounds_the_measured_peak():
     """The estimate's coefficients are measured: it must stay an upper bound of the peak
-    that simulate() allocates, and not a wild one. If the packaging is made to work in
-    blocks of samples, set budget.PAIRWISE_SAMPLES to the block (this test then says so)."""
+    that simulate() allocates, and not a wild one."""
     n, samples = 100, 51
     pts = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0)), -1).reshape(-1, 2) * 2.0
     sc = scenario_from_dict(
@@ -367,18 +372,20 @@ def test_the_memory_estimate_bounds_the_measured_peak():
     assert 0.5 * estimate < peak <= 1.2 * estimate, (peak, estimate)
 
 
-def test_numpy_path_hangs_are_refused_by_the_memory_budget():
+def test_numpy_path_hangs_are_refused_up_front():
     # 2,000 agents with a complete graph, 1,000 with scipy:Radau, 3,000 under Olfati-Saber:
-    # each used to run for many minutes on the numpy path.
+    # each used to run for many minutes on the numpy path. Since the pair arrays go over
+    # blocks of samples, the work budget (not the memory budget) refuses them.
     cases = [
-        (_swarm(2000, actuator={"u_max": 5.0}), "agents.count: the run needs about"),
-        (_swarm(1000, time={"method": "scipy:Radau"}), "agents.count: the run needs about"),
-        (_swarm(3000, protocol={"name": "olfati-saber"}), "agents.count: the run needs about"),
+        _swarm(2000, actuator={"u_max": 5.0}),
+        _swarm(1000, time={"method": "scipy:Radau"}),
+        _swarm(3000, protocol={"name": "olfati-saber"}),
     ]
-    for data, start in cases:
+    for data in cases:
+        n = data["agents"]["count"]
         with pytest.raises(ScenarioError) as info:
             scenario_from_dict(data)
-        assert str(info.value).startswith(start)
+        assert str(info.value).startswith(f"agents.count: {n} agents on the numpy path")
 
 
 def test_numpy_path_hangs_are_refused_by_the_work_budget_when_memory_allows(monkeypatch):

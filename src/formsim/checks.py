@@ -209,8 +209,12 @@ def square_matrix(field: str, value, n: int | None = None) -> np.ndarray:
 COORDINATE_LIMIT = 1e150
 
 
-def bounded(field: str, arr: np.ndarray, limit: float = COORDINATE_LIMIT) -> np.ndarray:
-    """Return ``arr`` if every entry has magnitude ``<= limit``, else raise naming the entry."""
+def bounded(field: str, arr: np.ndarray, limit: float | None = None) -> np.ndarray:
+    """Return ``arr`` if every entry has magnitude ``<= limit``, else raise naming the entry.
+
+    ``limit`` defaults to :data:`COORDINATE_LIMIT`, read at call time.
+    """
+    limit = COORDINATE_LIMIT if limit is None else limit
     big = np.abs(arr) > limit
     if big.any():
         idx = tuple(int(i) for i in np.argwhere(big)[0])

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .scenario.budget import PAIR_BLOCK_BYTES
+
 __all__ = [
     "METRICS",
     "CLAIMS",
@@ -85,7 +87,7 @@ def metric_label(name: str) -> str:
 #: blocks of samples (and of agent rows, when one sample alone is larger), so memory is
 #: ``O(PAIR_BUDGET)`` whatever ``n`` and ``T``. Each pair's value is computed as in one
 #: pass over all of them, so the results are the same bit for bit.
-PAIR_BUDGET = 64 * 2**20
+PAIR_BUDGET = PAIR_BLOCK_BYTES
 
 
 def _pair_blocks(T: int, n: int, d: int):

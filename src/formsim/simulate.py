@@ -18,7 +18,7 @@ from .metrics import compute_metrics
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
-from .scenario.budget import check_memory, check_work, output_samples
+from .scenario.budget import check_memory, check_work, output_samples, pair_block
 
 __all__ = ["simulate", "simulate_batch"]
 
@@ -156,13 +156,6 @@ def simulate(
     return result
 
 
-#: Bytes that one chunk of stored samples may take as ``(samples, n, n, d)`` float64 pair
-#: arrays when :func:`_package` evaluates the protocol at the samples: the terms broadcast
-#: over all pairs, so the samples go in chunks of ``PACKAGE_BUDGET // (8 n^2 d)`` (at
-#: least one). A run whose samples fit in one chunk is evaluated in one call, as before.
-PACKAGE_BUDGET = 64 * 2**20
-
-
 def _stored_inputs(protocol, x, v, t, filtered: bool):
     """``(u_terms, u_nominal, u, V)`` at the stored samples, in chunks of samples.
 
@@ -170,7 +163,9 @@ def _stored_inputs(protocol, x, v, t, filtered: bool):
     those of one call over all samples.
     """
     T, n, d = x.shape
-    chunk = max(1, PACKAGE_BUDGET // (8 * n * n * d))
+    # The terms broadcast over all pairs: blocks of samples bound the (samples, n, n, d)
+    # pair arrays (scenario.budget.PAIR_BLOCK_BYTES); one block is one call, as before.
+    chunk = pair_block(n, d)
     if T <= chunk:
         u_terms = protocol.control_terms(x, v, t)
         u_nominal = sum(u_terms.values())

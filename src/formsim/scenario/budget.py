@@ -8,8 +8,9 @@ alone, stated in the error message with their parts, so a refusal says what to s
 Memory (bytes, float64 = 8 bytes; ``n`` agents in ``d`` dimensions, ``T`` output samples,
 ``m`` obstacles)::
 
-    pairwise  8 (3 d + 1) n² T   the pair arrays of the stored samples: the control terms,
-                                 V and the metrics are evaluated on all T samples at once
+    pairwise  8 (3 d + 1) n² B   the pair arrays of the stored samples: the control terms,
+                                 V and the metrics are evaluated over blocks of B samples,
+                                 B = min(T, max(1, PAIR_BLOCK_BYTES // (8 n² d)))
     series    8 (8 + 2 m) n d T  x, v, u, u_nominal, the u terms and the solver's copy
     dense     8 · 6 n²           adjacency, Laplacian, h and the formation law's masks
     jacobian  8 · 4 (2 n d)²     implicit scipy methods (Radau, BDF, LSODA): J and its LU
@@ -17,8 +18,9 @@ Memory (bytes, float64 = 8 bytes; ``n`` agents in ``d`` dimensions, ``T`` output
 The coefficients are fitted to the tracemalloc peak of ``simulate``: over n = 4-1,000,
 T = 2-30,001, d = 2 and 3, the measured peak was 0.67-0.98 of the estimate (0.98 where the
 pair arrays dominate), so the estimate is an upper bound (``tests/test_hardening_inputs.py``
-checks one case). If the packaging is changed to evaluate the pair arrays in blocks of
-samples, ``T`` in the pairwise term becomes the block length: set :data:`PAIRWISE_SAMPLES`.
+checks one case). The packaging (:func:`formsim.simulate.simulate`) and the metrics
+(:mod:`formsim.metrics`) evaluate their pair arrays over blocks of samples of at most
+:data:`PAIR_BLOCK_BYTES`, which both read from here.
 
 Work (numpy path only; the compiled backend is not limited)::
 
@@ -44,7 +46,8 @@ __all__ = [
     "DEFAULT_MEMORY_BUDGET",
     "DEFAULT_WORK_BUDGET",
     "EVALUATIONS_PER_STEP",
-    "PAIRWISE_SAMPLES",
+    "PAIR_BLOCK_BYTES",
+    "pair_block",
     "IMPLICIT_METHODS",
     "memory_budget",
     "work_budget",
@@ -60,10 +63,16 @@ DEFAULT_MEMORY_BUDGET = 8 * 2**30
 #: Default work budget of one run on the numpy path, pair evaluations;
 #: ``FORMSIM_WORK_BUDGET`` overrides it.
 DEFAULT_WORK_BUDGET = 2e9
-#: How many stored samples the pair arrays of the packaging cover at once; ``None``:
-#: all of them (:func:`formsim.simulate` evaluates the control terms, V and the metrics on
-#: the whole trajectory).
-PAIRWISE_SAMPLES: int | None = None
+#: Bytes that one block of ``(samples, n, n, d)`` float64 pair arrays may take where the
+#: packaging and the metrics evaluate them over the stored samples (one sample at least).
+PAIR_BLOCK_BYTES = 64 * 2**20
+
+
+def pair_block(n: int, d: int) -> int:
+    """Samples per block of pair arrays: ``max(1, PAIR_BLOCK_BYTES // (8 n² d))``."""
+    return max(1, PAIR_BLOCK_BYTES // (8 * n * n * d))
+
+
 #: Right-hand-side evaluations per step, by method (scipy's implicit methods: per step,
 #: without their Jacobians, counted apart).
 EVALUATIONS_PER_STEP = {
@@ -130,7 +139,7 @@ def memory_estimate(
 ) -> dict[str, float]:
     """The parts of a run's peak memory, bytes (see the module docstring)."""
     nf, df = _as_float(n), _as_float(d)
-    block = samples if PAIRWISE_SAMPLES is None else min(samples, PAIRWISE_SAMPLES)
+    block = min(samples, max(1.0, PAIR_BLOCK_BYTES / (8.0 * nf * nf * df)))
     parts = {
         "pairwise": 8.0 * (3 * df + 1) * nf * nf * block,
         "series": 8.0 * (8 + 2 * obstacles) * nf * df * samples,
