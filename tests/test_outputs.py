@@ -421,3 +421,13 @@ def test_best_description_joins_two_sentences():
         best.number, best.value = 3, 1.5
         text = best_description(problem, best, "study")
         assert text.startswith(joined), text
+
+
+def test_formsim_list_cuts_descriptions_at_a_word_boundary():
+    from formsim.cli.list_cmd import shorten
+
+    text = "a grid of 24 agents crosses an obstacle field behind two leaders, then re-forms"
+    cut = shorten(text, 40)
+    assert len(cut) <= 40 and cut.endswith("…")
+    assert text.startswith(cut[:-1]) and text[len(cut) - 1] == " "  # a whole word
+    assert shorten("short", 40) == "short"

@@ -15,7 +15,16 @@ def list_():
 
     for name in builtin_names():
         sc = load_scenario(name)
-        first = sc.description.split(". ")[0].replace("\n", " ")
+        first = " ".join(sc.description.split(". ")[0].split())
         echo(
-            f"{name:18s} {sc.n:3d} agents, {sc.dim}-D, {len(sc.obstacles)} obstacles. {first[:70]}"
+            f"{name:18s} {sc.n:3d} agents, {sc.dim}-D, {len(sc.obstacles)} obstacles. "
+            f"{shorten(first, 70)}"
         )
+
+
+def shorten(text: str, width: int) -> str:
+    """``text`` cut at a word boundary to at most ``width`` characters, with an ellipsis."""
+    if len(text) <= width:
+        return text
+    cut = text[: width - 1].rsplit(" ", 1)[0].rstrip(" ,;:(")
+    return cut + "…"
