@@ -518,3 +518,15 @@ def test_wrong_types_are_also_type_errors():
         fs.simulate(sc, progress=3)
     with pytest.raises(FormsimTypeError, match=r"^scenario: expected a formsim\.Scenario"):
         fs.simulate({"name": "x"})
+
+
+def test_nesting_too_deep_for_the_toml_parser_names_the_key(tmp_path):
+    # Was: RecursionError (exit 3); then a message that named no key.
+    text = builtin_text("paper-b")
+    deep = "[" * 1000 + "1.0" + "]" * 1000
+    text = text.replace("center = [26.0, 16.0]", f"center = {deep}", 1)
+    assert deep in text
+    path = tmp_path / "deep.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ScenarioError, match=r"obstacles\[0\]\.center: arrays or tables are nested"):
+        load_scenario(path)

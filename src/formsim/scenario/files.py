@@ -85,7 +85,7 @@ def load_scenario(
         raise ScenarioError("", f"not valid TOML ({exc}); check the syntax", source) from None
     except RecursionError:
         raise ScenarioError(
-            "",
+            _deepest_key(text),
             "arrays or tables are nested too deeply to parse; scenario data nests "
             "sections, keys and rows of numbers, a few levels at most",
             source,
@@ -183,3 +183,40 @@ def _too_big(size: int | None = None) -> str:
 
 def _why(exc: BaseException) -> str:
     return getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+
+
+def _deepest_key(text: str) -> str:
+    """The dotted key whose value first nests brackets past a few levels, read off the text.
+
+    Used when ``tomllib`` itself cannot parse the nesting (a RecursionError), so that the
+    error still names the key: ``[[obstacles]]`` headers are counted, so the third
+    obstacle's ``center`` is ``obstacles[2].center``; a value may span lines. ``""`` if no
+    value nests that deep.
+    """
+    table, key, counts, depth = "", "", {}, 0
+    for line in text.splitlines():
+        stripped = line.strip()
+        if depth == 0:
+            if stripped.startswith("[["):
+                name = stripped.strip("[] ")
+                counts[name] = counts.get(name, -1) + 1
+                table = f"{name}[{counts[name]}]"
+                continue
+            if stripped.startswith("["):
+                table = stripped.strip("[] ")
+                continue
+            name, sep, stripped = stripped.partition("=")
+            if not sep:
+                continue
+            key = name.strip().strip('"')
+        in_string = False
+        for ch in stripped:
+            if ch == '"':
+                in_string = not in_string
+            elif ch == "#" and not in_string:
+                break
+            elif not in_string:
+                depth += (ch == "[") - (ch == "]")
+                if depth > 8:
+                    return f"{table}.{key}" if table else key
+    return ""
