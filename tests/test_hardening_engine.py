@@ -319,16 +319,14 @@ LONG = {"time.t_final": 1e6, "time.dt": 100.0}  # ~1e6 dopri5 steps, 1e4 samples
 
 
 def test_compiled_run_is_interruptible_and_reports_progress():
-    import _thread
-
     sc = load_scenario("paper-a", overrides=LONG)
     fs.simulate(sc, backend="numba", t_final=1.0, dt=0.1)  # compiled or loaded
     seen = []
     fired = []
 
-    def interrupt():
+    def interrupt():  # a real SIGINT, delivered to this (timer) thread
         fired.append(time.perf_counter())
-        _thread.interrupt_main()
+        signal.raise_signal(signal.SIGINT)
 
     timer = threading.Timer(2.5, interrupt)
     timer.start()
@@ -342,6 +340,19 @@ def test_compiled_run_is_interruptible_and_reports_progress():
     assert seen and all(b > a for a, b in zip(seen, seen[1:], strict=False)) and seen[-1] < 1e6
     # the kernel is free again: a short run afterwards is normal
     assert fs.simulate(sc, backend="numba", t_final=1.0, dt=0.1).status == "ok"
+
+
+def test_a_progress_callback_that_raises_stops_a_compiled_run():
+    sc = load_scenario("paper-a", overrides=LONG)
+
+    def progress(t):
+        if t < 1e6:
+            raise RuntimeError(f"stop at {t}")
+
+    start = time.perf_counter()
+    with pytest.raises(RuntimeError, match="stop at"):
+        fs.simulate(sc, backend="numba", progress=progress)
+    assert time.perf_counter() - start < 10.0  # the run alone takes about a minute
 
 
 def _spawn(args, **kw):

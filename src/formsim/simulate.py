@@ -170,6 +170,8 @@ def _first_overflow(u_terms, u_nominal, u, lyap, v):
     :attr:`Outcome.QUANTITY_OVERFLOW <formsim.integrate.outcomes.Outcome>`."""
     named = [(f"the {name} term of the input", arr) for name, arr in u_terms.items()]
     named += [("the input u", u_nominal), ("the applied input u", u)]
+    if np.isfinite(lyap).all() and all(np.isfinite(arr).all() for _, arr in named):
+        return None  # the usual case, at a tenth of the cost of the per-sample test
     bad = ~np.isfinite(lyap)
     for _, arr in named:
         bad |= ~np.isfinite(arr).all(axis=(1, 2))

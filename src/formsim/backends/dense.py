@@ -70,15 +70,19 @@ Step-size collapse and Ctrl-C
 The loop applies the driver's step floor (:func:`formsim.integrate.rk.step_floor`, spelled
 here) and its stall check (``STALL_WINDOW``), and leaves the state it gave up at in
 ``evy`` for :meth:`formsim.dynamics.ClosedLoop.stiffest`. The entry kernels release the GIL
-(``nogil``) and run in a worker thread while the main thread waits with a timeout; on
-Ctrl-C the main thread sets a flag in a shared float64 vector that the loop reads once per
-step, and re-raises KeyboardInterrupt when the loop has returned (:func:`_call_interruptibly`).
-The same vector carries the simulated time, for progress.
+(``nogil``) so that, while they run in the main thread, a watching thread woken by the
+signal's wakeup fd can set a flag in a shared float64 vector that the loop reads once per
+step; the loop returns and Python raises KeyboardInterrupt (:class:`_Watch`). The same
+vector carries the simulated time, for progress.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import select
+import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -123,7 +127,7 @@ OK, EVENT_OBSTACLE, EVENT_AGENTS = 0, 1, 2
 FAIL_FIXED, FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_NONFINITE, FAIL_ENDED = range(3, 8)
 FAIL_STALLED, FAIL_INIT = 8, 9
 # Not a way a run ends: the loop stopped on the interrupt flag (``ctl[0]``), and the
-# Python entry points raise KeyboardInterrupt (see _call_interruptibly).
+# Python entry points raise KeyboardInterrupt (see _Watch).
 INTERRUPTED = 10
 _OUTCOMES = {
     OK: (Outcome.OK, ()),
@@ -1219,9 +1223,9 @@ def _solve_core(
     indices, first non-finite sample or -1, chord flag, has-nf flag, steps whose event
     scan ran out of its budget) and ``info_f``
     (event time or the time of a failure at a finite state, failure data, time of
-    ``nf``). ``ctl`` is shared with the caller's thread: the loop stops (status
-    ``INTERRUPTED``) once ``ctl[0]`` is not 0, and writes its time to ``ctl[1 + slot]``
-    at every step.
+    ``nf``). ``ctl`` is shared with a watching thread (:class:`_Watch`): the loop stops
+    (status ``INTERRUPTED``) once ``ctl[0]`` is not 0, and writes its time to
+    ``ctl[2 + slot]`` at every step.
     """
     m = y0.size
     n, d = p.n, p.d
@@ -1356,9 +1360,9 @@ def _run(
             )
             nfev += 1
     t_window = t0
-    ctl[1 + slot] = t
+    ctl[2 + slot] = t
     while t < t_end:
-        if ctl[0] != 0.0:  # the caller's thread was interrupted
+        if ctl[0] != 0.0:  # Ctrl-C (or a progress callback that raised)
             status = INTERRUPTED
             break
         if nsteps >= max_steps:
@@ -1461,7 +1465,7 @@ def _run(
         h_last = hh
         t = t_new
         nsteps += 1
-        ctl[1 + slot] = t
+        ctl[2 + slot] = t
         if not _all_finite(y):  # the steppers never accept one; kept as in the driver
             status = FAIL_NONFINITE
             fa = t_before
@@ -1545,11 +1549,12 @@ def _solve_one(
     info_f,
     ctl,
     slot,
+    mark_done,
 ):
     """One run; ``nch`` None: serial right-hand side, an int: threaded over agents.
 
-    Releases the GIL (``nogil``) so that the caller's main thread can wait for it with a
-    timeout and still take Ctrl-C (:func:`_call_interruptibly`).
+    Releases the GIL (``nogil``) so that :class:`_Watch`'s thread can set the interrupt
+    flag ``ctl[0]`` while it runs; with ``mark_done``, sets ``ctl[1] = 1`` at the end.
     """
     _solve_core(
         method,
@@ -1573,6 +1578,8 @@ def _solve_one(
         ctl,
         slot,
     )
+    if mark_done:
+        ctl[1] = 1.0
 
 
 @njit(parallel=True, nogil=True, **_JIT)
@@ -1597,7 +1604,7 @@ def _solve_batch(
     ctl,
 ):
     """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`;
-    run ``b`` writes its time to ``ctl[1 + b]``."""
+    run ``b`` writes its time to ``ctl[2 + b]``, and ``ctl[1] = 1`` marks the end."""
     for b in prange(Y0.shape[0]):
         _solve_one(
             method,
@@ -1620,7 +1627,9 @@ def _solve_batch(
             info_f[b],
             ctl,
             b,
+            False,
         )
+    ctl[1] = 1.0
 
 
 # ----------------------------------------------------------------------------------
@@ -1696,61 +1705,134 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
     )
 
 
-#: Seconds the main thread waits for the compiled loop per poll (between polls it takes
-#: Ctrl-C and reports progress).
+#: Seconds between progress reports of a compiled run (from :class:`_Watch`'s thread).
 _POLL = 0.05
 #: Seconds after the start before progress is first reported (a short run reports only
 #: its end, from the caller).
 _PROGRESS_DELAY = 1.0
-#: Seconds to wait, after Ctrl-C, for the loop to see the flag (once per step) and return.
-_INTERRUPT_WAIT = 0.5
 
 
-def _call_interruptibly(kernel, args, ctl, progress=None):
-    """``kernel(*args)`` in a worker thread while the main thread waits, so that Ctrl-C
-    stops a compiled run: raises KeyboardInterrupt within about a step of the signal.
+class _Run:
+    """One compiled call that :class:`_Watch` looks after."""
 
-    ``ctl`` (float64, ``(1 + runs,)``) is the kernel's control vector: on Ctrl-C the main
-    thread sets ``ctl[0] = 1``, the loop sees it at its next step and returns (status
-    ``INTERRUPTED``), and KeyboardInterrupt is re-raised here. ``ctl[1:]`` hold the runs'
-    simulated times: from ``_PROGRESS_DELAY`` s on, ``progress(min(ctl[1:]))`` is called
-    from the waiting loop whenever it has advanced. Off the main thread (where Python
-    delivers no signals) the kernel runs in the calling thread.
+    def __init__(self, ctl, progress):
+        self.ctl, self.progress = ctl, progress
+        self.start = time.perf_counter()
+        self.shown = -np.inf
+        self.error = None
+
+
+class _Watch:
+    """Ctrl-C and progress for compiled kernels, which run in the calling (main) thread.
+
+    Python runs its SIGINT handler between two bytecodes of the main thread, never while
+    that thread is in a compiled loop. Its C-level handler, though, also writes the
+    signal's number to the "wakeup fd" (:func:`signal.set_wakeup_fd`), from whatever
+    thread the signal interrupts. During a compiled call that fd is one end of a socket
+    pair; a daemon thread blocked on the other end sets the kernel's flag ``ctl[0]``,
+    and the loop, which reads it once per step, returns (status ``INTERRUPTED``). The
+    kernels release the GIL (``nogil``) so that this thread can run meanwhile. Back in
+    Python, the pending handler raises KeyboardInterrupt. The previous wakeup fd (an
+    asyncio loop's, say) is restored afterwards and gets every byte forwarded meanwhile.
+
+    The same thread calls ``progress(t)`` every ``_POLL`` s from ``_PROGRESS_DELAY`` s
+    on, with the simulated time the loop writes to ``ctl[2:]`` (the least, for a
+    batch); a callback that raises stops the run and its exception is re-raised in the
+    caller. The kernel runs where it was called: no thread is started per call, nothing
+    moves between cores, and a call that is not in the main thread (which Python gives
+    no signals) runs plainly.
     """
-    if threading.current_thread() is not threading.main_thread():
-        kernel(*args)
-        return
-    box = []
 
-    def work():
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.pid = None
+        self.run = None
+        self.previous = -1
+
+    def _start(self) -> None:
+        if self.pid == os.getpid():
+            return
+        # First use in this process (or after a fork, which copies no threads).
+        r, w = socket.socketpair()
+        w.setblocking(False)
+        self.r, self.w, self.pid = r, w, os.getpid()
+        threading.Thread(target=self._watch, args=(r,), name="formsim-sigint", daemon=True).start()
+
+    def call(self, kernel, args, ctl, progress=None) -> None:
+        """``kernel(*args)``, stopped by Ctrl-C through ``ctl`` (see the class notes)."""
+        if threading.current_thread() is not threading.main_thread():
+            kernel(*args)
+            return
+        try:
+            self._start()
+            old = signal.set_wakeup_fd(self.w.fileno(), warn_on_full_buffer=False)
+        except (ValueError, OSError):  # no signals here (an embedded interpreter)
+            kernel(*args)
+            return
+        if old != self.w.fileno():
+            self.previous = old
+        run = _Run(ctl, progress)
+        self.run = run
+        if progress is not None:
+            self._send(b"\0")  # wake the watcher: it polls while a run reports progress
         try:
             kernel(*args)
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
-            box.append(exc)
+        finally:
+            with self.lock:  # no progress call is in flight past this point
+                self.run = None
+            signal.set_wakeup_fd(self.previous)
+        if run.error is not None:
+            raise run.error
 
-    worker = threading.Thread(target=work, name="formsim-compiled", daemon=True)
-    start = time.perf_counter()
-    shown = -np.inf
-    try:
-        worker.start()
-        worker.join(_POLL)
-        while worker.is_alive():
-            if progress is not None and time.perf_counter() - start >= _PROGRESS_DELAY:
-                now = float(ctl[1:].min())
-                if now > shown:
-                    progress(now)
-                    shown = now
-            worker.join(_POLL)
-    except KeyboardInterrupt:
-        ctl[0] = 1.0
-        worker.join(_INTERRUPT_WAIT)
-        raise
-    if box:
-        raise box[0]
+    def _send(self, data: bytes) -> None:
+        try:
+            self.w.send(data)
+        except OSError:  # a full buffer: the watcher is awake anyway
+            pass
+
+    def _watch(self, sock) -> None:
+        sigint = int(signal.SIGINT)
+        while True:
+            run = self.run
+            polling = run is not None and run.progress is not None and run.ctl[1] == 0.0
+            try:
+                ready, _, _ = select.select([sock], [], [], _POLL if polling else None)
+                data = sock.recv(512) if ready else b""
+            except OSError:  # pragma: no cover - the socket was closed
+                return
+            run = self.run
+            if sigint in data and run is not None:
+                run.ctl[0] = 1.0
+            signals = bytes(b for b in data if b)
+            if signals and self.previous >= 0:
+                try:
+                    os.write(self.previous, signals)
+                except OSError:
+                    pass
+            if run is not None and run.progress is not None:
+                self._report(run)
+
+    def _report(self, run) -> None:
+        with self.lock:
+            if self.run is not run or run.ctl[1] != 0.0:  # over
+                return
+            if time.perf_counter() - run.start < _PROGRESS_DELAY:
+                return
+            now = float(run.ctl[2:].min())
+            if now > run.shown:
+                run.shown = now
+                try:
+                    run.progress(now)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                    run.error = exc
+                    run.ctl[0] = 1.0
+
+
+_WATCH = _Watch()
 
 
 def _raise_if_interrupted(status) -> None:
-    if np.any(np.asarray(status) == INTERRUPTED):  # pragma: no cover - only with ctl[0] set
+    if np.any(np.asarray(status) == INTERRUPTED):
         raise KeyboardInterrupt("compiled run interrupted")
 
 
@@ -1776,9 +1858,8 @@ def solve_compiled(
     evaluates the right-hand side with threads; the result is the same bit for bit.
     With ``loop`` (a ``ClosedLoop``), ``loop.last_nonfinite`` is set as the numpy run
     would have set it, so that ``loop.diagnose`` words a failure the same way.
-    Ctrl-C stops the run within about one step (KeyboardInterrupt, see
-    :func:`_call_interruptibly`), and ``progress(t)`` is called while it runs, from a
-    second on.
+    Ctrl-C stops the run within about one step (KeyboardInterrupt, see :class:`_Watch`),
+    and ``progress(t)`` is called while it runs, from a second on (from another thread).
 
     Raises
     ------
@@ -1799,10 +1880,10 @@ def solve_compiled(
     out = np.empty((t_eval.size, m))
     ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
     ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
-    ctl = np.zeros(2)
+    ctl = np.zeros(3)  # interrupt flag, done, time
     args = (code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
-    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0)
-    _call_interruptibly(_solve_one, args, ctl, progress)
+    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True)
+    _WATCH.call(_solve_one, args, ctl, progress)
     _raise_if_interrupted(ii[I_STATUS])
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
@@ -1916,10 +1997,10 @@ def solve_batch_compiled(
         out = np.zeros((B, 1, m))
     ylast, evy, nf = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m + 2))
     ii, ff = np.zeros((B, _NI), dtype=np.int64), np.zeros((B, _NF))
-    ctl = np.zeros(1 + B)
+    ctl = np.zeros(2 + B)  # interrupt flag, done, each run's time
     args = (code, t_eval, Y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
     args += (int(max_steps), p, out, ke, ylast, evy, nf, ii, ff, ctl)
-    _call_interruptibly(_solve_batch, args, ctl)
+    _WATCH.call(_solve_batch, args, ctl)
     _raise_if_interrupted(ii[:, I_STATUS])
     status = ii[:, I_STATUS].copy()
     n_out = ii[:, I_NOUT].copy()
