@@ -393,7 +393,7 @@ def test_numpy_path_hangs_are_refused_by_the_work_budget_when_memory_allows(monk
     with pytest.raises(
         ScenarioError,
         match=r"^agents\.count: 1000 agents on the numpy path \(the compiled backend does not "
-        r"support method 'scipy:Radau'.*over the work budget of 2e\+09 \(FORMSIM_WORK_BUDGET\)",
+        r"support method 'scipy:Radau'.*over the work budget of 2e\+08 \(FORMSIM_WORK_BUDGET\)",
     ):
         scenario_from_dict(_swarm(1000, time={"method": "scipy:Radau"}))
     with pytest.raises(ScenarioError, match=r"^agents\.count: 3000 agents on the numpy path"):
@@ -530,3 +530,11 @@ def test_nesting_too_deep_for_the_toml_parser_names_the_key(tmp_path):
     path.write_text(text, encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"obstacles\[0\]\.center: arrays or tables are nested"):
         load_scenario(path)
+
+
+def test_a_vanishing_formation_side_is_blamed_on_the_side():
+    # Was: "formation.shape: points 0 and 1 coincide" for formation.side = 1e-300.
+    with pytest.raises(
+        ScenarioError, match=r"^octahedron-3d \(built-in\): formation\.side \(1e-300\)"
+    ):
+        load_scenario("octahedron-3d", {"formation.side": 1e-300})

@@ -26,12 +26,7 @@ T_CAP = 0.5
 BUDGET = Budget(validate_s=10.0, run_s=20.0, memory_mb=4096)
 
 #: Cause -> indices of the cases it fails (seen failing; remove an entry once fixed).
-KNOWN: dict[str, tuple[int, ...]] = {
-    "exit 3, OverflowError: a TOML integer beyond float range (10**309, 10**400)": (7, 20),
-    "exit 3, RecursionError: an array nested 100,000 deep (tomllib recursion)": (9,),
-    "exit 3 MemoryError or hang: 10**7 agents reach the O(n^2) start check": (23,),
-    "hang: 2,000 agents on a complete graph on the numpy path": (24,),
-}
+KNOWN: dict[str, tuple[int, ...]] = {}
 
 
 def _runs(index: int) -> bool:

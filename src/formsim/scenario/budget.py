@@ -29,8 +29,8 @@ Work (numpy path only; the compiled backend is not limited)::
 with one step per output interval (``rk4`` takes exactly that many; the adaptive methods
 took about a tenth as many on paper-b) and the evaluations per step of
 :data:`EVALUATIONS_PER_STEP`. The numpy right-hand side costs 230-390 ns per pair
-(measured, n = 300-2,000, on a loaded 2-core machine), so the default budget of 2e9 is
-some minutes.
+(measured, n = 300-2,000, on a loaded 2-core machine), so the default budget of 2e8 is
+about a minute.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ __all__ = [
 DEFAULT_MEMORY_BUDGET = 8 * 2**30
 #: Default work budget of one run on the numpy path, pair evaluations;
 #: ``FORMSIM_WORK_BUDGET`` overrides it.
-DEFAULT_WORK_BUDGET = 2e9
+DEFAULT_WORK_BUDGET = 2e8
 #: Bytes that one block of ``(samples, n, n, d)`` float64 pair arrays may take where the
 #: packaging and the metrics evaluate them over the stored samples (one sample at least).
 PAIR_BLOCK_BYTES = 64 * 2**20
@@ -102,7 +102,7 @@ def _env_number(name: str, default: float, unit_suffixes: bool) -> float:
     except ValueError:
         value = math.nan
     if not (math.isfinite(value) and value > 0):
-        example = "8GiB or 8589934592" if unit_suffixes else "2e9"
+        example = "8GiB or 8589934592" if unit_suffixes else "2e8"
         raise ScenarioError(
             name, f"(environment variable) {raw!r} is not a positive number; e.g. {example}"
         )
@@ -118,7 +118,7 @@ def memory_budget() -> float:
 
 
 def work_budget() -> float:
-    """The pair evaluations a numpy-path run may take: ``FORMSIM_WORK_BUDGET`` or 2e9."""
+    """The pair evaluations a numpy-path run may take: ``FORMSIM_WORK_BUDGET`` or 2e8."""
     return _env_number("FORMSIM_WORK_BUDGET", DEFAULT_WORK_BUDGET, False)
 
 

@@ -669,6 +669,9 @@ def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
         return Formation.from_points(p)
     shape = _string(f, "shape", "formation", choices=SHAPES)
     side = _number(f, "side", "formation", 1.0, positive=True)
+    if not 1e-100 <= side <= 1e100:
+        # Points a side apart must stay distinct (and their squared distances finite).
+        raise ScenarioError("formation.side", f"({side:g}) must lie in [1e-100, 1e100] m")
     columns = _integer(f, "columns", "formation", minimum=1) if "columns" in f else None
     angle = _number(f, "angle", "formation", 90.0, positive=True)
     pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
