@@ -431,3 +431,19 @@ def test_formsim_list_cuts_descriptions_at_a_word_boundary():
     assert len(cut) <= 40 and cut.endswith("…")
     assert text.startswith(cut[:-1]) and text[len(cut) - 1] == " "  # a whole word
     assert shorten("short", 40) == "short"
+
+
+def test_a_deeply_nested_set_value_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    deep = "[" * 5000 + "1" + "]" * 5000
+    res = subprocess.run(
+        [sys.executable, "-m", "formsim", "validate", "paper-b", "--set", f"time.dt={deep}"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines() == [
+        "error: --set time.dt: the value nests too deeply; give a number, string or row"
+    ]

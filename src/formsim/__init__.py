@@ -5,7 +5,7 @@ Second-Order Multiagent Systems with Directed Topology*, Math. Probl. Eng. 2020.
 """
 
 from . import _moved
-from .errors import FormsimError, FormsimWarning, ScenarioError
+from .errors import FormsimError, FormsimTypeError, FormsimWarning, ScenarioError
 from .model.formation import Formation
 from .model.graph import Graph
 from .model.obstacles import Obstacle
@@ -22,6 +22,7 @@ _moved.install()
 
 __all__ = [
     "FormsimError",
+    "FormsimTypeError",
     "FormsimWarning",
     "ScenarioError",
     "Graph",

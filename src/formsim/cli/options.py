@@ -96,6 +96,10 @@ def parse_sets(items: tuple[str, ...]) -> dict:
             value = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:
             value = raw
+        except RecursionError:
+            raise FormsimError(
+                f"--set {key.strip()}", "the value nests too deeply; give a number, string or row"
+            ) from None
         out[key.strip()] = value
     return out
 
