@@ -47,7 +47,8 @@ class Formation:
         n = h.shape[0]
         if n < 1:
             raise FormsimError(field, "needs at least one agent")
-        if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1:
+        dim = integer("dim", dim)
+        if dim < 1:
             raise FormsimError("dim", f"({dim!r}) must be a positive integer")
         rel_tol = real_scalar("rel_tol", rel_tol, positive=True)
         bounded(field, h)
@@ -218,7 +219,8 @@ def shape_points(
     if name not in SHAPES:
         raise FormsimError(field, f"unknown shape {name!r}; choose one of {SHAPES}")
     side = real_scalar("formation.side", side, positive=True)
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+    n = integer(field, n)
+    if n < 1:
         raise FormsimError(field, f"agent count ({n!r}) must be a positive integer")
     if name in SOLIDS and n != SOLIDS[name]:
         raise FormsimError(field, f"a {name} has {SOLIDS[name]} agents, not {n}")
@@ -232,7 +234,8 @@ def shape_points(
         return np.column_stack([side * np.arange(n), np.zeros(n)])
     if name == "grid":
         cols = columns if columns is not None else int(np.ceil(np.sqrt(n)))
-        if isinstance(cols, bool) or not isinstance(cols, int) or cols < 1:
+        cols = integer("formation.columns", cols)
+        if cols < 1:
             raise FormsimError("formation.columns", f"({cols!r}) must be a positive integer")
         k = np.arange(n)
         return side * np.column_stack([k % cols, k // cols]).astype(float)

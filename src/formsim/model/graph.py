@@ -134,7 +134,8 @@ class Graph:
             raise FormsimError(
                 "graph.kind", f"unknown kind {describe(name)}; choose one of {KINDS}"
             )
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        n = integer("graph.kind", n)
+        if n < 1:
             raise FormsimError("graph.kind", f"agent count ({n!r}) must be a positive integer")
         weight = real_scalar("graph.weight", weight, positive=True)
         a = np.zeros((n, n))
