@@ -1,11 +1,11 @@
 """Compiled (numba) backend: the paper protocol (eq. 16) fused with RK4 / DP5(4) loops.
 
 This module reproduces the readable numpy reference step for step:
-:mod:`formsim.protocols.terms` (the right-hand side), :mod:`formsim.integrate.rk` (the
+:mod:`formsim.protocols.paper` (the right-hand side), :mod:`formsim.integrate.rk` (the
 steppers, their error control and dense output) and :func:`formsim.integrate.solve`
 (output sampling, events with their rate-bound scan and Brent refinement, events on the
 chord of a failed fixed step, failures). Entry points: :func:`params_from_scenario`,
-:func:`rhs`, :func:`solve_compiled`, :func:`solve_batch_compiled`. ``tests/test_compiled.py``
+:func:`rhs`, :func:`solve_compiled`, :func:`solve_batch_compiled`. ``tests/test_backend_dense.py``
 pins this module to the reference.
 
 Each law is one scalar ``@njit`` function that every loop calls: the formation kernel's
@@ -16,7 +16,7 @@ twins of :mod:`formsim.model.potentials`. Run outcomes and their messages come f
 
 Layout and summation order
 --------------------------
-The flat state is ``y = [x.ravel(), v.ravel()]`` as in :class:`formsim.simulate.ClosedLoop`.
+The flat state is ``y = [x.ravel(), v.ravel()]`` as in :class:`formsim.dynamics.ClosedLoop`.
 For every agent ``i`` the formation sum runs over ``j = 0..n-1`` in order, and the
 velocity and obstacle sums likewise; the terms are added as ``((u^x + u^v) + u^o) + u^r``
 like :meth:`Protocol.control`. The numpy reference sums through ``einsum``/BLAS (whose
@@ -56,7 +56,7 @@ Every kernel is cached (``cache=True``), and numba checks a cached function agai
 own source file only (and a closure's free variables): it does NOT notice an edit in
 ANOTHER file to a function that the cached one calls, whose code it holds inlined. So the
 ``@njit`` functions here call only ``@njit`` functions of this file: the scalar laws are
-spelled here, not shared with :mod:`formsim.backends.sparse` (``tests/test_compiled.py``
+spelled here, not shared with :mod:`formsim.backends.sparse` (``tests/test_backend_dense.py``
 checks that no compiled function in ``backends/`` calls one from another file). Globals
 read by the kernels are frozen into the cache in the same way, so the status codes and
 the kernel codes tested in :func:`_kernel_ds` are this file's own literals (a test pins

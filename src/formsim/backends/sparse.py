@@ -10,16 +10,16 @@ one right-hand side costs ``O(N k)`` time and memory instead of ``O(N^2)``:
           - Σ_{k: δ_ik <= R_k} 2 ∂U_k/∂(δ^2) (x_i - O_k)                  (eqs. 13-15)
 
 with ``s_ij = ||x_i - x_j||^2``, ``e_ij = v_i - v_j`` and ``δ_ik = ||x_i - O_k||``. This is
-term for term :class:`formsim.protocols.terms.FormationTerm` (``w_ij = a_ij``),
-:class:`~formsim.protocols.terms.VelocityConsensusTerm` and
-:class:`~formsim.protocols.terms.ObstacleAvoidanceTerm`: the obstacle gradient is the same
+term for term :class:`formsim.protocols.paper.FormationTerm` (``w_ij = a_ij``),
+:class:`~formsim.protocols.paper.VelocityConsensusTerm` and
+:class:`~formsim.protocols.paper.ObstacleAvoidanceTerm`: the obstacle gradient is the same
 rational expression, zero beyond ``R_k`` and continued inside ``r_k`` (a trial stage stays
 finite; an accepted state with ``δ <= r`` ends the run as a collision).
 
 Data layout
 -----------
 * The state is flat, ``y = [x.ravel(), v.ravel()]`` with ``x, v`` of shape ``(n, d)``, as in
-  :class:`formsim.simulate.ClosedLoop`; ``d = 2`` and ``d = 3`` (any ``d >= 1``) share one
+  :class:`formsim.dynamics.ClosedLoop`; ``d = 2`` and ``d = 3`` (any ``d >= 1``) share one
   code path.
 * The graph is CSR: row ``i`` (``indices[indptr[i]:indptr[i+1]]``, sorted) lists the agents
   ``j`` with ``a_ij > 0``, with ``weights`` (``a_ij``) and ``distances`` (``h_ij``) alongside.
@@ -47,11 +47,11 @@ numba checks a cached function against its own source file only (and a closure's
 variables): it does NOT notice an edit in ANOTHER file to a function that the cached one
 calls, whose code it holds inlined. So the compiled functions here call only compiled
 functions of this file, and the scalar laws are spelled here, not shared with
-:mod:`formsim.backends.dense` (``tests/test_compiled.py`` checks that no compiled function
+:mod:`formsim.backends.dense` (``tests/test_backend_dense.py`` checks that no compiled function
 in ``backends/`` calls one from another file). Numbers from other files reach the kernels
 as closure variables (the RK4 weights), which numba does key on, or as arguments; the
 kernel codes tested in :func:`_kernel_ds` are this file's literals, pinned to
-``KERNEL_CODES`` by ``tests/test_sparse.py``.
+``KERNEL_CODES`` by ``tests/test_backend_sparse.py``.
 
 Departures from :func:`formsim.simulate`
 -----------------------------------------
@@ -864,7 +864,7 @@ def _as_out(swarm: SparseSwarm, out) -> np.ndarray:
 
 
 # Classical RK4 builds each stage from the previous slope alone: the subdiagonal of RK4.A
-# (0.5, 0.5, 1), which tests/test_sparse.py checks is all of A.
+# (0.5, 0.5, 1), which tests/test_backend_sparse.py checks is all of A.
 _RK4_STAGES = tuple(float(RK4.A[s, s - 1]) for s in range(1, 4))
 
 

@@ -32,7 +32,7 @@ Measured:
   the interpreter, numpy, scipy, numba and LLVM (about 200 MB before any swarm exists).
 
 The answer is checked too: at N = 1e3 one sparse RK4 step equals one step of the dense
-numpy reference (the terms of :mod:`formsim.protocols.terms` with ``w_ij = a_ij`` under
+numpy reference (the terms of :mod:`formsim.protocols.paper` with ``w_ij = a_ij`` under
 :class:`formsim.integrate.rk.RK4`) to 1e-10, and at every N the threaded step equals the
 serial one bit for bit.
 """

@@ -10,7 +10,7 @@ message is the reference's, character for character.
 
 The two collision events are worded by :meth:`formsim.dynamics.ClosedLoop.events` on the
 numpy path; :data:`Outcome.EVENT_OBSTACLE` and :data:`Outcome.EVENT_AGENTS` hold the same
-text, and ``tests/test_compiled.py`` pins the two together.
+text, and ``tests/test_backend_dense.py`` pins the two together.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Scalar potentials of squared distance, each with its derivative.
 
-Forces are derived from these in one place, :mod:`formsim.protocols.terms`:
+Forces are derived from these in one place, :mod:`formsim.protocols.paper`:
 for a pair potential ``φ(s)``, ``s = ||x_i - x_j||^2``, the gradient is
 ``∇_{x_i} φ = 2 φ'(s) (x_i - x_j)``.
 
