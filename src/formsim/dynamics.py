@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .integrate import Event
+from .integrate.outcomes import Outcome
 from .model.obstacles import ObstacleField
 from .protocols.build import build_protocol
 from .protocols.paper import PaperProtocol
@@ -69,10 +70,7 @@ class ClosedLoop:
 
             def describe_obstacle(t, y):
                 i, k = self.obstacle_contact(y)
-                return (
-                    f"collision at t={t:.6f} s: agent {i} reached the surface of "
-                    f"obstacles[{k}] (distance to centre = radius {f.radius[k]:g} m)"
-                )
+                return Outcome.EVENT_OBSTACLE.message(t=t, agent=i, obstacle=k, radius=f.radius[k])
 
             evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed))
         dmin = self.scenario.collision_distance
@@ -85,10 +83,7 @@ class ClosedLoop:
 
             def describe_agents(t, y):
                 i, j = self.agent_contact(y)
-                return (
-                    f"collision at t={t:.6f} s: agents {i} and {j} came within "
-                    f"collision_distance {dmin:g} m"
-                )
+                return Outcome.EVENT_AGENTS.message(t=t, i=i, j=j, distance=dmin)
 
             def relative_speed(t, y):
                 return 2.0 * self._max_speed(t, y)
@@ -114,7 +109,7 @@ class ClosedLoop:
 
     @staticmethod
     def coincidence_message(t: float, i: int, j: int) -> str:
-        return f"collision at t={t:.6f} s: agents {i} and {j} coincide (distance 0)"
+        return Outcome.EVENT_COINCIDE.message(t=t, i=i, j=j)
 
     def first_coincidence(self, x: np.ndarray) -> tuple[int, int, int] | None:
         """The first sample of ``x`` ``(T, n, d)`` where two agents coincide, as

@@ -57,6 +57,10 @@ class Outcome(enum.Enum):
         "collision at t={t:.6f} s: agents {i} and {j} came within "
         "collision_distance {distance:g} m",
     )
+    EVENT_COINCIDE = (
+        "event",
+        "collision at t={t:.6f} s: agents {i} and {j} coincide (distance 0)",
+    )
     FIXED_STEP_NONFINITE = (
         "failed",
         "non-finite state in the fixed step from t={t0:.6g} to t={t1:.6g}",
