@@ -171,16 +171,18 @@ def _stored_inputs(protocol, x, v, t, filtered: bool):
         u_nominal = sum(u_terms.values())
         u = protocol.control(x, v, t) if filtered else u_nominal
         return u_terms, u_nominal, u, protocol.lyapunov(x, v)
-    u_terms, u_nominal, u, lyap = {}, np.empty_like(x), np.empty_like(x), np.empty(T)
+    u_terms, u_nominal, lyap = {}, np.empty_like(x), np.empty(T)
+    u = np.empty_like(x) if filtered else u_nominal
     for lo in range(0, T, chunk):
         sl = slice(lo, lo + chunk)
         terms = protocol.control_terms(x[sl], v[sl], t[sl])
         for name, arr in terms.items():
             u_terms.setdefault(name, np.empty_like(x))[sl] = arr
         u_nominal[sl] = sum(terms.values())
-        u[sl] = protocol.control(x[sl], v[sl], t[sl]) if filtered else u_nominal[sl]
+        if filtered:
+            u[sl] = protocol.control(x[sl], v[sl], t[sl])
         lyap[sl] = protocol.lyapunov(x[sl], v[sl])
-    return u_terms, u_nominal, (u if filtered else u_nominal), lyap
+    return u_terms, u_nominal, u, lyap
 
 
 def _first_overflow(u_terms, u_nominal, u, lyap, v):
