@@ -408,37 +408,6 @@ def test_pair_loop_compiles_to_packed_vector_code(tmp_path):
 # -- one spelling per law, one table per vocabulary ---------------------------
 
 
-def _foreign_calls(dispatcher, home: str) -> list[str]:
-    """Compiled functions defined outside the file ``home`` that ``dispatcher`` calls.
-
-    A callee is found by name: a global or closure variable of the function (or of the
-    code nested in it), or an attribute of a module it names.
-    """
-    import inspect
-    import types
-
-    from numba.core.dispatcher import Dispatcher
-
-    py = dispatcher.py_func
-    names: set[str] = set()
-    todo = [py.__code__]
-    while todo:
-        code = todo.pop()
-        names.update(code.co_names)
-        todo.extend(c for c in code.co_consts if isinstance(c, types.CodeType))
-    objs = [py.__globals__.get(n) for n in names]
-    objs += [cell.cell_contents for cell in py.__closure__ or ()]
-    modules = [o for o in objs if isinstance(o, types.ModuleType)]
-    objs += [getattr(m, n, None) for m in modules for n in names]
-    return sorted(
-        {
-            o.py_func.__qualname__
-            for o in objs
-            if isinstance(o, Dispatcher) and inspect.getsourcefile(o.py_func) != home
-        }
-    )
-
-
 def _backend_dispatchers(module) -> list:
     """The module's own compiled functions, with those its factories return in tuples."""
     import inspect
@@ -453,35 +422,15 @@ def _backend_dispatchers(module) -> list:
     return found
 
 
-def test_the_foreign_call_check_sees_calls_into_another_file():
-    import numba
-
-    from formsim.backends.dense import _kernel_ds
-
-    @numba.njit
-    def via_module(s):
-        return C._kernel_ds(0, s, 1.0)
-
-    @numba.njit
-    def via_name(s):
-        return _kernel_ds(0, s, 1.0)
-
-    @numba.njit
-    def own(s):
-        return via_name(s)
-
-    assert _foreign_calls(via_module, __file__) == ["_kernel_ds"]
-    assert _foreign_calls(via_name, __file__) == ["_kernel_ds"]
-    assert _foreign_calls(own, __file__) == []
-
-
-def test_no_compiled_function_in_backends_calls_one_from_another_file():
-    """numba's cache does not notice edits in another file that a cached function calls
-    (see the backends' module notes), so each backend keeps its compiled calls in its file."""
+def test_every_cached_kernel_in_backends_is_keyed_on_all_compiled_sources():
+    """numba stamps a cache with its function's own file only; backends._cache adds the
+    hash of every compiled source, so an edit to a callee or a constant in another file
+    recompiles (see the backends' module notes)."""
     import importlib
     import pkgutil
 
     import formsim.backends as pkg
+    from formsim.backends._cache import sources_stamp
 
     counts = {}
     for info in pkgutil.iter_modules(pkg.__path__):
@@ -489,8 +438,32 @@ def test_no_compiled_function_in_backends_calls_one_from_another_file():
         dispatchers = _backend_dispatchers(module)
         counts[info.name] = len(dispatchers)
         for disp in dispatchers:
-            assert _foreign_calls(disp, module.__file__) == [], (info.name, disp.__name__)
+            own, key = disp._cache._cache_file._source_stamp
+            assert key == sources_stamp(), (info.name, disp.__name__)
     assert counts["dense"] >= 30 and counts["sparse"] >= 9  # the check saw the kernels
+
+
+def test_the_sources_stamp_changes_with_any_compiled_source(tmp_path, monkeypatch):
+    from formsim.backends import _cache
+
+    pkg = tmp_path / "formsim"
+    for entry in _cache.SOURCES:
+        src = _cache._PACKAGE / entry
+        files = sorted(src.glob("*.py")) if src.is_dir() else [src]
+        for f in files:
+            dst = pkg / f.relative_to(_cache._PACKAGE)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(f.read_bytes())
+    monkeypatch.setattr(_cache, "_PACKAGE", pkg)
+    stamps = []
+    for edit in (None, "integrate/rk.py", "model/potentials.py", "backends/sparse.py"):
+        if edit is not None:
+            with open(pkg / edit, "a", encoding="utf-8") as fh:
+                fh.write("\n# edited\n")
+        _cache.sources_stamp.cache_clear()
+        stamps.append(_cache.sources_stamp())
+    _cache.sources_stamp.cache_clear()
+    assert len(set(stamps)) == 4
 
 
 @pytest.mark.parametrize("name", ["log-inverse-square", "log-inverse"])

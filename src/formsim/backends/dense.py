@@ -52,18 +52,14 @@ more for the threaded path; a warm cache loads in well under a second.
 
 numba's cache
 -------------
-Every kernel is cached (``cache=True``), and numba checks a cached function against its
-own source file only (and a closure's free variables): it does NOT notice an edit in
-ANOTHER file to a function that the cached one calls, whose code it holds inlined. So the
-``@njit`` functions here call only ``@njit`` functions of this file: the scalar laws are
-spelled here, not shared with :mod:`formsim.backends.sparse` (``tests/test_backend_dense.py``
-checks that no compiled function in ``backends/`` calls one from another file). Globals
-read by the kernels are frozen into the cache in the same way, so the status codes and
-the kernel codes tested in :func:`_kernel_ds` are this file's own literals (a test pins
-the latter to ``KERNEL_CODES``). The Runge-Kutta tableau, its step-size control constants and
-``LAST_STEP_SLACK`` are read from :mod:`formsim.integrate.rk`, the event probes, the
-scan budget and the stall window from :mod:`formsim.integrate.driver`: after editing those,
-delete this module's cache (``backends/__pycache__/dense.*.nbi`` and ``.nbc``).
+Every kernel is cached (``cache=True``). numba checks a cached function against its own
+source file only, so :func:`formsim.backends._cache.stamp` (called at the end of this
+module) keys every cache here on a hash of all the compiled sources
+(:data:`~formsim.backends._cache.SOURCES`: ``backends/``, ``integrate/``,
+``model/potentials.py``): an edit to any of them, a constant of
+:mod:`formsim.integrate.rk` or :mod:`formsim.integrate.driver` included, recompiles the
+kernels. Compiled functions may therefore call compiled functions of other files in
+``backends/``.
 
 Step-size collapse and Ctrl-C
 -----------------------------
@@ -96,6 +92,7 @@ from ..integrate.driver import EVENT_PROBES, SCAN_BUDGET, STALL_WINDOW
 from ..integrate.events import EventRecord
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
+from ._cache import stamp
 
 __all__ = [
     "CompiledParams",
@@ -119,8 +116,7 @@ PARALLEL_MIN_AGENTS = 256
 
 METHOD_CODES = {"rk4": 0, "dopri5": 1}
 
-# Status codes of the compiled driver. They are this file's own numbers (the compiled code
-# tests them, and numba's cache would not see them change in another file); _OUTCOMES maps
+# Status codes of the compiled driver, this file's own numbers; _OUTCOMES maps
 # each to its outcome in formsim.integrate.outcomes, with the names of the fields the core
 # leaves in info_f[F_A], info_f[F_B] for its message.
 OK, EVENT_OBSTACLE, EVENT_AGENTS = 0, 1, 2
@@ -323,8 +319,7 @@ def params_from_scenario(scenario) -> CompiledParams:
 
 # The laws, one scalar function each (numpy twins in formsim.model.potentials). Every loop
 # below calls them; LLVM inlines them there, and the pair loops stay packed vector code
-# (module notes). They live in this file, not in one shared with sparse.py: numba's cache
-# would not notice an edit to another file (module notes).
+# (module notes).
 
 
 @njit(**_HOT)
@@ -2038,3 +2033,7 @@ def solve_batch_compiled(
         scenario,
         int(max_steps),
     )
+
+
+# Every cached kernel above is keyed on all the compiled sources (backends._cache).
+stamp(globals())

@@ -43,15 +43,12 @@ obstacle gradient of eq. (14) (:func:`_obstacle_ds2`). Kernel codes come from
 
 numba's cache
 -------------
-numba checks a cached function against its own source file only (and a closure's free
-variables): it does NOT notice an edit in ANOTHER file to a function that the cached one
-calls, whose code it holds inlined. So the compiled functions here call only compiled
-functions of this file, and the scalar laws are spelled here, not shared with
-:mod:`formsim.backends.dense` (``tests/test_backend_dense.py`` checks that no compiled function
-in ``backends/`` calls one from another file). Numbers from other files reach the kernels
-as closure variables (the RK4 weights), which numba does key on, or as arguments; the
-kernel codes tested in :func:`_kernel_ds` are this file's literals, pinned to
-``KERNEL_CODES`` by ``tests/test_backend_sparse.py``.
+Every kernel is cached (``cache=True``) and keyed, by
+:func:`formsim.backends._cache.stamp` at the end of this module, on a hash of all the
+compiled sources (``backends/``, ``integrate/``, ``model/potentials.py``), not only this
+file: an edit to any of them recompiles the kernels. The scalar laws are still spelled
+here (the kernel codes tested in :func:`_kernel_ds` are pinned to ``KERNEL_CODES`` by
+``tests/test_backend_sparse.py``).
 
 Departures from :func:`formsim.simulate`
 -----------------------------------------
@@ -80,6 +77,7 @@ from ..integrate.rk import RK4, fixed_step_count, fixed_step_end
 from ..model.obstacles import Obstacle, ObstacleField
 from ..model.potentials import KERNEL_CODES, KERNELS, Kernel
 from ..results import EventInfo
+from ._cache import stamp
 
 __all__ = [
     "SparseSwarm",
@@ -104,8 +102,7 @@ _MAX_CELLS_ABS = 1 << 24  # cap on grid cells, whatever the obstacle count
 # ----------------------------------------------------------------------------------
 # the laws, one scalar function each (numpy twins in formsim.model.potentials)
 # ----------------------------------------------------------------------------------
-# They live in this file, not in one shared with dense.py: numba's cache would not notice
-# an edit to another file (module notes). The association of each product is this path's
+# The association of each product is this path's
 # own (it differs from dense.py's), kept so that results do not change.
 
 
@@ -1057,3 +1054,8 @@ def simulate_sparse(
         event,
         {"nsteps": done, "wall_time": wall, "parallel": st.parallel},
     )
+
+
+# Every cached kernel above is keyed on all the compiled sources (backends._cache).
+stamp(globals())
+stamp({f"kernel{k}": f for k, f in enumerate(_SERIAL + _PARALLEL)})
