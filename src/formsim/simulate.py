@@ -64,11 +64,14 @@ def simulate(
     ----------
     scenario
         From :func:`formsim.load_scenario` or built directly.
-    backend : {"auto", "numba", "numpy"}
+    backend : {"auto", "numba", "numpy", "sparse"}
         ``"numba"``: the compiled right-hand side and integrator loop; ``"numpy"``: the
         readable reference; ``"auto"`` (default): numba where it applies (the paper
         protocol without saturation, methods rk4 and dopri5), else numpy. Both give
-        the same result to rounding (tested to 1e-10).
+        the same result to rounding (tested to 1e-10). A scenario stored sparsely
+        (``scenario.sparse``: more than 1000 agents on a ``graph.knn`` graph, pairs
+        ``"graph"``) runs on ``"sparse"`` (:mod:`formsim.backends.sparse_run`), the one
+        engine that reads it; ``result.stats["backend"]`` says which ran.
     progress
         Called with the simulated time after every accepted step (numpy backend); the
         compiled loop reports from its waiting thread, about 20 times a second after the
@@ -106,6 +109,10 @@ def simulate(
         )
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
+    if engine == "sparse":  # a scenario stored sparsely: formsim.backends.sparse_run
+        from .backends.sparse_run import simulate_sparse_scenario
+
+        return simulate_sparse_scenario(scenario, progress)
     check_work(scenario, engine)
     tc = scenario.time
     loop = ClosedLoop(scenario)
@@ -362,6 +369,8 @@ def simulate_batch(
     block = integer("block", block, minimum=1)
     scenario = _time_options(scenario, options)
     engine = select_backend(scenario, backend)
+    if engine == "sparse":
+        raise FormsimError("scenario", "batches of a scenario stored sparsely are not supported")
     check_work(scenario, engine)
     if engine == "numba":
         # The compiled batch keeps the full trajectories of `block` runs at once.

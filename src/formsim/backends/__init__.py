@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 __all__ = ["BACKENDS", "compiled_supported", "select_backend", "compile_count"]
 
-BACKENDS = ("auto", "numba", "numpy")
+BACKENDS = ("auto", "numba", "numpy", "sparse")
 
 
 def compiled_supported(scenario: Scenario) -> str | None:
@@ -37,8 +37,27 @@ def compiled_supported(scenario: Scenario) -> str | None:
 
 
 def select_backend(scenario: Scenario, backend: str) -> str:
+    """The engine that runs ``scenario`` when ``backend`` is asked for.
+
+    A scenario stored sparsely (:attr:`Scenario.sparse`) runs on ``"sparse"`` (the only
+    engine that reads its CSR graph); ``"sparse"`` is refused for any other scenario.
+    """
     if backend not in BACKENDS:
         raise FormsimError("backend", f"({backend!r}) must be one of {', '.join(BACKENDS)}")
+    if getattr(scenario, "sparse", False):
+        if backend in ("auto", "sparse"):
+            return "sparse"
+        raise FormsimError(
+            "backend",
+            f"({backend!r}) this scenario is stored sparsely (more than 1000 agents on a kNN "
+            "graph), which only the sparse engine runs; use backend='auto' or 'sparse'",
+        )
+    if backend == "sparse":
+        raise FormsimError(
+            "backend",
+            "the sparse engine runs only scenarios stored sparsely (more than 1000 agents, "
+            "graph.knn, formation.pairs = 'graph'); use backend='auto'",
+        )
     if backend == "numpy":
         return "numpy"
     why = compiled_supported(scenario)

@@ -72,7 +72,12 @@ def summary_dict(result: Result) -> dict:
 
 
 def write_trajectory_csv(result: Result, path: Path) -> None:
-    """Long form: one row per time and agent, ``t, agent, x, y[, z], vx, vy[, vz], ux, ...``."""
+    """Long form: one row per time and agent, ``t, agent, x, y[, z], vx, vy[, vz], ux, ...``.
+
+    For a scenario stored sparsely (``scenario.sparse``) only the seeded agent sample of
+    the figures (:func:`formsim.outputs.swarm_figures.agent_sample`) is written: the
+    ``agent`` column holds their indices; ``trajectory.npz`` holds every agent.
+    """
     axes = (
         "xyz"[: result.scenario.dim]
         if result.scenario.dim <= 3
@@ -80,11 +85,16 @@ def write_trajectory_csv(result: Result, path: Path) -> None:
     )
     cols = ["t", "agent", *axes, *(f"v{a}" for a in axes), *(f"u{a}" for a in axes)]
     T, n, d = result.x.shape
-    t = np.repeat(result.t, n)[:, None]
-    agent = np.tile(np.arange(n), T)[:, None]
-    body = np.hstack(
-        [t, agent, result.x.reshape(-1, d), result.v.reshape(-1, d), result.u.reshape(-1, d)]
-    )
+    x, v, u = result.x, result.v, result.u
+    who = np.arange(n)
+    if getattr(result.scenario, "sparse", False):
+        from .swarm_figures import agent_sample
+
+        who = agent_sample(n)
+        x, v, u = x[:, who], v[:, who], u[:, who]
+    t = np.repeat(result.t, who.size)[:, None]
+    agent = np.tile(who, T)[:, None]
+    body = np.hstack([t, agent, x.reshape(-1, d), v.reshape(-1, d), u.reshape(-1, d)])
     fmt = ["%.10g", "%d"] + ["%.17g"] * (3 * d)
     import io
 
@@ -168,14 +178,22 @@ def write_run_into(
         "lyapunov": result.lyapunov,
     }
     arrays.update({f"u_{k}": a for k, a in result.u_terms.items()})
-    if result.u_nominal is not None and not np.array_equal(result.u_nominal, result.u):
+    if (
+        result.u_nominal is not None
+        and result.u_nominal is not result.u
+        and not np.array_equal(result.u_nominal, result.u)
+    ):
         arrays["u_nominal"] = result.u_nominal
     atomic_write(npz, lambda f: np.savez_compressed(f, **arrays))
     written.append(npz)
     toml = out / "scenario.toml"
     atomic_write(toml, result.scenario.to_toml().encode())
     written.append(toml)
-    if plots:
+    if plots and getattr(result.scenario, "sparse", False):
+        from .swarm_figures import save_swarm_figures
+
+        written += save_swarm_figures(result, out)
+    elif plots:
         from .plotting import save_figures
 
         written += save_figures(result, out)

@@ -56,6 +56,10 @@ __all__ = [
     "check_memory",
     "work_estimate",
     "check_work",
+    "STORED_FLOATS_MAX",
+    "stored_every",
+    "sparse_memory_estimate",
+    "check_sparse_memory",
 ]
 
 #: Default memory budget of one run, bytes (8 GiB); ``FORMSIM_MEMORY_BUDGET`` overrides it.
@@ -235,6 +239,8 @@ def check_work(scenario, backend: str = "auto", *, n_key: str = "agents.count") 
     """
     from ..backends import compiled_supported
 
+    if backend == "sparse" or getattr(scenario, "sparse", False):
+        return  # O(N k) per step (formsim.backends.sparse), not n² pair evaluations
     why = compiled_supported(scenario)
     if backend == "numba" or (backend == "auto" and why is None):
         return
@@ -256,4 +262,65 @@ def check_work(scenario, backend: str = "auto", *, n_key: str = "agents.count") 
         f"{_count(max(samples - 1, 1))} steps), over the work budget of {budget:.2g} "
         "(FORMSIM_WORK_BUDGET); use the compiled backend (protocol 'paper' without "
         "saturation, method rk4 or dopri5), fewer agents or fewer output samples",
+    )
+
+
+# -- scenarios stored sparsely (formsim.backends.sparse_run) ---------------------------
+
+#: The most floats a sparse run stores for its trajectory: ``x``, ``v`` and ``u`` at the
+#: stored samples, ``3 n d S <= STORED_FLOATS_MAX`` (64 MiB). Beyond it only every
+#: :func:`stored_every`-th step is stored (the engine still checks every step).
+STORED_FLOATS_MAX = 2**23
+
+
+def stored_every(n: int, d: int, steps: int) -> int:
+    """Store every ``k``-th of ``steps`` RK4 steps so that ``3 n d S <= STORED_FLOATS_MAX``.
+
+    ``S`` counts the initial state, every ``k``-th step and the last one, so
+    ``S <= steps // k + 2``; at least the first and the last state are stored.
+    """
+    cap = max(2, STORED_FLOATS_MAX // (3 * n * d))
+    if steps + 1 <= cap:
+        return 1
+    return max(1, math.ceil(steps / max(1, cap - 2)))
+
+
+def sparse_memory_estimate(
+    n: int, d: int, samples: int | float, k: int, obstacles: int = 0
+) -> dict[str, float]:
+    """The parts of a sparse run's peak memory, bytes (docs/scenarios.md, "Limits on size").
+
+    ``graph`` 8 · 12 · 2 k n: the symmetric kNN edges (at most ``2 k n``) as the scenario's
+    CSR, rows and desired distances, the engine's copies, and the sort keys of the build;
+    ``state`` 8 · 12 n d: the state, its next value and the RK4 stages; ``series``
+    ``8 · 3 n d S``: ``x``, ``v``, ``u`` at the ``S`` stored samples (thinned,
+    :func:`stored_every`); ``obstacles`` 8 · 16 m.
+    """
+    nf, df = _as_float(n), _as_float(d)
+    steps = max(_as_float(samples) - 1.0, 1.0)
+    cap = max(2.0, STORED_FLOATS_MAX / (3.0 * nf * df))
+    stored = min(steps + 1.0, cap + 1.0)
+    return {
+        "graph": 8.0 * 12 * 2 * k * nf,
+        "state": 8.0 * 12 * nf * df,
+        "series": 8.0 * 3 * nf * df * stored,
+        "obstacles": 8.0 * 16 * obstacles,
+    }
+
+
+def check_sparse_memory(
+    n: int, d: int, samples: int | float, k: int, obstacles: int, *, n_key: str = "agents.count"
+) -> None:
+    """Refuse a sparse run whose :func:`sparse_memory_estimate` exceeds the budget."""
+    parts = sparse_memory_estimate(n, d, samples, k, obstacles)
+    total = sum(parts.values())
+    budget = memory_budget()
+    if total <= budget:
+        return
+    detail = ", ".join(f"{name} {size(b)}" for name, b in parts.items() if b)
+    raise ScenarioError(
+        n_key,
+        f"the sparse run needs about {size(total)} ({_count(n)} agents in {d}-D, {k} "
+        f"neighbours: {detail}), over the memory budget of {size(budget)} "
+        "(FORMSIM_MEMORY_BUDGET); use fewer agents or a smaller graph.knn",
     )

@@ -20,11 +20,14 @@ from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
+from ..model.sparse import SparseFormation, SparseGraph, template_distances
 from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
-from .budget import check_memory, check_work, output_samples
+from .budget import check_memory, check_sparse_memory, check_work, output_samples
+from .generators import SPARSE_MIN_AGENTS, generate_obstacles, grid_points, knn_edges
 from .schema import (
     GENERATOR_KEYS,
     SCHEMA,
+    TEMPLATE_GENERATOR_KEYS,
     VELOCITY_GENERATOR_KEYS,
     _integer,
     _number,
@@ -43,6 +46,7 @@ __all__ = [
     "Reference",
     "scenario_from_dict",
     "check_start",
+    "check_start_sparse",
 ]
 
 METHOD_NAMES = ("rk4", "dopri5")
@@ -148,6 +152,10 @@ class Scenario:
         Agents closer than this end the run as a collision; 0 turns the check off.
     formation_tolerance, velocity_tolerance : float
         Thresholds of ``convergence_time`` and claims C1, C2.
+    source : dict or None
+        For a scenario stored sparsely (:attr:`sparse`): the ``[agents]``, ``[graph]``,
+        ``[formation]`` and ``[[obstacles]]`` tables as given (generators), which
+        :meth:`to_dict` writes back instead of ``n x n`` matrices and 100,000 rows.
     """
 
     name: str
@@ -165,6 +173,7 @@ class Scenario:
     formation_tolerance: float = 0.05
     velocity_tolerance: float = 0.05
     description: str = ""
+    source: dict | None = None
 
     def __post_init__(self):
         # Built directly (not by scenario_from_dict), a Scenario still gets its parts'
@@ -178,6 +187,16 @@ class Scenario:
     @property
     def dim(self) -> int:
         return self.positions.shape[1]
+
+    @property
+    def sparse(self) -> bool:
+        """Whether the graph and formation are stored sparsely (CSR, distances on edges).
+
+        True above :data:`~formsim.scenario.generators.SPARSE_MIN_AGENTS` agents with
+        ``graph.knn`` and ``formation.pairs = "graph"``; such a scenario runs on the sparse
+        engine (:mod:`formsim.backends.sparse_run`).
+        """
+        return isinstance(self.graph, SparseGraph)
 
     def replace(self, **changes) -> Scenario:
         """A copy with fields replaced (``time=...``, ``positions=...``), re-validated."""
@@ -195,6 +214,13 @@ class Scenario:
                 )
         bounded("agents.positions", x)
         bounded("agents.velocities", v)
+        if self.sparse:
+            check_start_sparse(x, self.obstacles, self.protocol, self.formation, self.graph)
+            x.setflags(write=False)
+            v.setflags(write=False)
+            source = copy.deepcopy(self.source)
+            source["agents"].update(positions=x.tolist(), velocities=v.tolist())
+            return replace(self, positions=x, velocities=v, source=source)
         check_start(
             x,
             self.obstacles,
@@ -236,6 +262,13 @@ class Scenario:
         time = _time_from_dict({**self.time.__dict__, **changes}, "")
         key = "agents.count"
         samples = output_samples(time.t_final, time.dt)
+        if self.sparse:
+            k = int(np.diff(self.graph.indptr).max()) if self.graph.nnz else 1
+            _check_sparse_supported(
+                time, self.protocol, self.actuator, self.reference, 0.0, self.dim
+            )
+            check_sparse_memory(self.n, self.dim, samples, k, len(self.obstacles), n_key=key)
+            return replace(self, time=time)
         check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
         out = replace(self, time=time)
         check_work(out, n_key=key)
@@ -254,16 +287,27 @@ class Scenario:
         if self.description:
             d["description"] = self.description
         d["time"] = {k: v for k, v in self.time.__dict__.items()}
-        d["agents"] = {"positions": self.positions.tolist(), "velocities": self.velocities.tolist()}
-        d["graph"] = {"adjacency": self.graph.adjacency.tolist()}
-        d["formation"] = {"distances": self.formation.distances.tolist(), "pairs": self.pairs}
+        if self.source is not None:
+            # Stored sparsely: the generators as given (seeded, so they reproduce exactly).
+            for key in ("agents", "graph", "formation"):
+                d[key] = copy.deepcopy(self.source[key])
+        else:
+            d["agents"] = {
+                "positions": self.positions.tolist(),
+                "velocities": self.velocities.tolist(),
+            }
+            d["graph"] = {"adjacency": self.graph.adjacency.tolist()}
+            d["formation"] = {"distances": self.formation.distances.tolist(), "pairs": self.pairs}
         d["protocol"] = {k: v for k, v in self.protocol.__dict__.items() if k != "options"}
         for key, opts in self.protocol.options.items():
             if opts:
                 d["protocol"][key] = dict(opts)
         if self.actuator.u_max is not None:
             d["actuator"] = {"u_max": self.actuator.u_max, "saturation": self.actuator.saturation}
-        if self.obstacles:
+        if self.source is not None:
+            if "obstacles" in self.source:
+                d["obstacles"] = copy.deepcopy(self.source["obstacles"])
+        elif self.obstacles:
             d["obstacles"] = [
                 {
                     "center": o.center.tolist(),
@@ -358,8 +402,8 @@ def _check_parts(sc: Scenario) -> None:
         "name": str,
         "description": str,
         "time": TimeConfig,
-        "graph": Graph,
-        "formation": Formation,
+        "graph": (Graph, SparseGraph),
+        "formation": (Formation, SparseFormation),
         "protocol": ProtocolConfig,
         "actuator": Actuator,
         "obstacles": tuple,
@@ -367,9 +411,10 @@ def _check_parts(sc: Scenario) -> None:
     for key, cls in kinds.items():
         value = getattr(sc, key)
         if not isinstance(value, cls):
+            name = cls[0].__name__ if isinstance(cls, tuple) else cls.__name__
             raise ScenarioError(
                 key,
-                f"expected a {cls.__name__}, got {type(value).__name__}; "
+                f"expected a {name}, got {type(value).__name__}; "
                 "build scenarios with load_scenario or scenario_from_dict",
             )
     for key in ("positions", "velocities"):
@@ -390,6 +435,12 @@ def _check_parts(sc: Scenario) -> None:
         )
     if sc.pairs not in ("all", "graph"):
         raise ScenarioError("formation.pairs", f"({sc.pairs!r}) must be 'all' or 'graph'")
+    if isinstance(sc.graph, SparseGraph) != isinstance(sc.formation, SparseFormation) or (
+        isinstance(sc.graph, SparseGraph) and (sc.pairs != "graph" or sc.source is None)
+    ):
+        raise ScenarioError(
+            "graph", "a sparse graph needs a sparse formation, pairs = 'graph' and its source"
+        )
     for k, ob in enumerate(sc.obstacles):
         if not isinstance(ob, Obstacle) or ob.dim != d:
             raise ScenarioError(f"obstacles[{k}]", f"expected an Obstacle in {d}-D")
@@ -484,7 +535,7 @@ def _dims(agents: dict, formation: dict) -> tuple[int, int, str]:
             real_array("formation.distances", formation["distances"], ndim=2).shape[0],
             ("formation.distances"),
         )
-    elif "template" in formation:
+    elif isinstance(formation.get("template"), list):
         n, key = (
             real_array("formation.template", formation["template"], ndim=2).shape[0],
             ("formation.template"),
@@ -502,7 +553,7 @@ def _dims(agents: dict, formation: dict) -> tuple[int, int, str]:
     if dim is None:
         if isinstance(pos, dict) and "box" in pos:
             dim = real_array("agents.positions.box", pos["box"], ndim=2).shape[1]
-        elif "template" in formation:
+        elif isinstance(formation.get("template"), list):
             dim = real_array("formation.template", formation["template"], ndim=2).shape[1]
         elif solid is not None:
             dim = 3
@@ -514,14 +565,15 @@ def _dims(agents: dict, formation: dict) -> tuple[int, int, str]:
 
 
 def _generate(
-    spec, n: int, dim: int, rng: np.random.Generator, formation: Formation, where: str
+    spec, n: int, dim: int, rng: np.random.Generator, points: np.ndarray, where: str
 ) -> np.ndarray:
     """Initial positions or velocities: explicit rows, or a seeded generator table.
 
     ``where`` is ``"agents.positions"`` or ``"agents.velocities"``; each has its own
     generators (:data:`~formsim.scenario.schema.GENERATOR_KEYS` and
     :data:`~formsim.scenario.schema.VELOCITY_GENERATOR_KEYS`). Velocities may also be
-    one row, ``[vx, vy]``, which every agent starts with.
+    one row, ``[vx, vy]``, which every agent starts with. ``points`` ``(n, d)`` are the
+    formation's (centred) points, for ``around``.
     """
     velocities = where == "agents.velocities"
     keys = VELOCITY_GENERATOR_KEYS if velocities else GENERATOR_KEYS
@@ -568,6 +620,15 @@ def _generate(
                     "or one row for all agents",
                 )
             raise unknown_key(key, keys, where + ".")
+    if "grid" in spec:
+        for key in ("box", "around", "noise"):
+            if key in spec:
+                raise ScenarioError(
+                    f"{where}.{key}", "does not apply with 'grid' (give one generator)"
+                )
+        return grid_points(spec, n, dim, rng, where)
+    if "jitter" in spec:
+        raise ScenarioError(f"{where}.jitter", "only applies with 'grid'")
     if "box" in spec:
         if "around" in spec:
             raise ScenarioError(where, "give one of 'box' or 'around', not both")
@@ -592,24 +653,34 @@ def _generate(
         if center.size != dim:
             raise ScenarioError(f"{where}.center", f"needs {dim} coordinates")
         bounded(f"{where}.center", center)
-        return formation.points + center + noise * rng.standard_normal((n, dim))
+        return points + center + noise * rng.standard_normal((n, dim))
     raise ScenarioError(
         where,
         "a generator table needs "
-        + ("'box'" if velocities else "'box' or 'around'")
+        + ("'box'" if velocities else "'box', 'grid' or 'around'")
         + ", e.g. { box = [[lo...], [hi...]] }",
     )
 
 
-def _graph_from_dict(g: dict, n: int) -> Graph:
-    given = [k for k in ("adjacency", "edges", "kind") if k in g]
+def _graph_from_dict(g: dict, n: int, points: np.ndarray | None = None) -> Graph:
+    given = [k for k in ("adjacency", "edges", "kind", "knn") if k in g]
     if len(given) != 1:
+        which = "adjacency, edges, kind or knn" if "knn" in given else "adjacency, edges or kind"
         raise ScenarioError(
             "graph",
-            "give exactly one of adjacency, edges or kind"
-            + (f" (got {', '.join(given)})" if given else ""),
+            f"give exactly one of {which}" + (f" (got {', '.join(given)})" if given else ""),
         )
-    if "weight" in g and "kind" not in g:
+    if "symmetric" in g and "knn" not in g:
+        raise ScenarioError("graph.symmetric", "only applies with graph.knn")
+    if "knn" in g:
+        # Small scenarios: the kNN edges of the formation's points as a dense Graph, so
+        # that everything downstream is as for any other graph.
+        k, symmetric, weight = _knn_options(g)
+        indptr, cols = knn_edges(points, k, symmetric)
+        a = np.zeros((n, n))
+        a[np.repeat(np.arange(n), np.diff(indptr)), cols] = weight
+        return Graph(a, field="graph.knn")
+    if "weight" in g and "kind" not in g and "knn" not in g:
         raise ScenarioError(
             "graph.weight",
             f"only applies with graph.kind; with graph.{given[0]} give each edge's weight "
@@ -639,6 +710,56 @@ def _graph_from_dict(g: dict, n: int) -> Graph:
         raise ScenarioError(exc.field, exc.reason) from None
 
 
+def _knn_options(g: dict) -> tuple[int, bool, float]:
+    """``(k, symmetric, weight)`` of a ``graph.knn`` generator."""
+    k = _integer(g, "knn", "graph", minimum=1)
+    symmetric = g.get("symmetric", True)
+    if not isinstance(symmetric, bool):
+        raise ScenarioError("graph.symmetric", f"expected true or false, got {describe(symmetric)}")
+    weight = _number(g, "weight", "graph", 1.0, positive=True)
+    return k, symmetric, weight
+
+
+def _template_generator(spec: dict, n: int, dim: int) -> np.ndarray:
+    """Template points from ``formation.template = { grid = ..., jitter = ..., seed = ... }``."""
+    where = "formation.template"
+    for key in spec:
+        if key not in TEMPLATE_GENERATOR_KEYS:
+            raise unknown_key(key, TEMPLATE_GENERATOR_KEYS, where + ".")
+    if "grid" not in spec:
+        raise ScenarioError(where, "a template generator needs 'grid', e.g. { grid = 1.0 }")
+    seed = _integer(spec, "seed", where, 0)
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    return grid_points(spec, n, dim, rng, where)
+
+
+def _template_points(f: dict, n: int, dim: int) -> np.ndarray:
+    """The template ``(n, d)`` of a sparse scenario: rows, a generator, or a named shape."""
+    if isinstance(f.get("template"), dict):
+        return _template_generator(f["template"], n, dim)
+    if "template" in f:
+        p = real_array("formation.template", f["template"], ndim=2)
+        if p.shape != (n, dim):
+            raise ScenarioError(
+                "formation.template",
+                f"must have shape {n} x {dim} "
+                f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}",
+            )
+        bounded("formation.template", p)
+        return p
+    shape = _string(f, "shape", "formation", choices=SHAPES)
+    side = _number(f, "side", "formation", 1.0, positive=True)
+    columns = _integer(f, "columns", "formation", minimum=1) if "columns" in f else None
+    angle = _number(f, "angle", "formation", 90.0, positive=True)
+    pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
+    if pts.shape[1] > dim:
+        raise ScenarioError(
+            "formation.shape",
+            f"a {shape} needs {pts.shape[1]}-D agents, but agents live in {dim}-D",
+        )
+    return np.pad(pts, ((0, 0), (0, dim - pts.shape[1])))
+
+
 def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
     given = [k for k in ("distances", "template", "shape") if k in f]
     if len(given) != 1:
@@ -658,6 +779,8 @@ def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
                 f"must be {n} x {n} for {n} agents, got {h.shape[0]} x {h.shape[1]}",
             )
         return Formation(h, dim)
+    if isinstance(f.get("template"), dict):
+        return Formation.from_points(_template_generator(f["template"], n, dim))
     if "template" in f:
         p = real_array("formation.template", f["template"], ndim=2)
         if p.shape != (n, dim):
@@ -755,28 +878,51 @@ def _scenario_from_dict(data: dict) -> Scenario:
     agents = _require(data, "agents", "")
     fsec = _require(data, "formation", "")
     n, dim, n_key = _dims(agents, fsec)
+    gsec = _require(data, "graph", "")
+    obs_list = data.get("obstacles", [])
+    if not isinstance(obs_list, list):
+        obs_list = []  # check_keys has refused it already; kept for the type checker
+    sparse = _stored_sparsely(n, gsec, fsec)
     # Before anything of size n x n (graph, formation) or T x n x d is allocated.
     samples = output_samples(time.t_final, time.dt)
-    check_memory(n, dim, samples, len(data.get("obstacles", [])), time.method, n_key=n_key)
-    formation = _formation_from_dict(fsec, n, dim)
+    m_obs = sum(_generated_count(ob) for ob in obs_list)
+    if sparse:
+        k_nn = _integer(gsec, "knn", "graph", minimum=1)
+        check_sparse_memory(n, dim, samples, k_nn, m_obs, n_key=n_key)
+        formation = None
+        points = _template_points(fsec, n, dim)
+        points = points - points.mean(axis=0)
+    else:
+        check_memory(n, dim, samples, m_obs, time.method, n_key=n_key)
+        formation = _formation_from_dict(fsec, n, dim)
+        points = formation.points
     seed = _integer(agents, "seed", "agents", 0)
     rng = np.random.default_rng(seed)
     positions = _generate(
-        _require(agents, "positions", "agents"), n, dim, rng, formation, "agents.positions"
+        _require(agents, "positions", "agents"), n, dim, rng, points, "agents.positions"
     )
     if "velocities" in agents:
-        velocities = _generate(agents["velocities"], n, dim, rng, formation, "agents.velocities")
+        velocities = _generate(agents["velocities"], n, dim, rng, points, "agents.velocities")
     else:
         velocities = np.zeros((n, dim))
     bounded("agents.positions", positions)
     bounded("agents.velocities", velocities)
-    graph = _graph_from_dict(_require(data, "graph", ""), n)
+    if sparse:
+        graph, formation = _sparse_parts(gsec, points)
+    else:
+        graph = _graph_from_dict(gsec, n, points)
     pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
     protocol = _protocol_from_dict(data.get("protocol", {}))
     actuator = _actuator_from_dict(data.get("actuator", {}))
     obstacles = []
-    for k, ob in enumerate(data.get("obstacles", [])):
+    for k, ob in enumerate(obs_list):
         where = f"obstacles[{k}]"
+        if "count" in ob:
+            obstacles += _generated_obstacles(ob, where, dim, positions)
+            continue
+        for key in ("count", "region", "clearance", "seed"):
+            if key in ob:
+                raise ScenarioError(f"{where}.{key}", "only applies with count (a generator)")
         for key in ("center", "radius", "detection_radius"):
             _require(ob, key, where)
         obstacle = Obstacle(ob["center"], ob["radius"], ob["detection_radius"], field=where)
@@ -831,11 +977,20 @@ def _scenario_from_dict(data: dict) -> Scenario:
     msec = data.get("metrics", {})
     ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
     vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
-    check_start(
-        positions, obstacles, collision_distance, protocol, formation, graph.adjacency, pairs
-    )
+    if sparse:
+        _check_sparse_supported(time, protocol, actuator, reference, collision_distance, dim)
+        check_start_sparse(positions, obstacles, protocol, formation, graph)
+    else:
+        check_start(
+            positions, obstacles, collision_distance, protocol, formation, graph.adjacency, pairs
+        )
     positions.setflags(write=False)
     velocities.setflags(write=False)
+    source = None
+    if sparse:
+        source = {key: copy.deepcopy(data[key]) for key in ("agents", "graph", "formation")}
+        if obs_list:
+            source["obstacles"] = copy.deepcopy(obs_list)
     scenario = Scenario(
         name=name,
         time=time,
@@ -852,9 +1007,86 @@ def _scenario_from_dict(data: dict) -> Scenario:
         formation_tolerance=ftol,
         velocity_tolerance=vtol,
         description=description,
+        source=source,
     )
     check_work(scenario, n_key=n_key)
     return scenario
+
+
+def _stored_sparsely(n: int, gsec: dict, fsec: dict) -> bool:
+    """Whether a scenario is stored sparsely (:data:`SPARSE_MIN_AGENTS`, docs/scenarios.md).
+
+    Above :data:`SPARSE_MIN_AGENTS` agents, with the graph from ``graph.knn``, the
+    formation law over graph pairs only and a formation of points (a template or a shape,
+    not an ``n x n`` matrix of distances).
+    """
+    return (
+        n > SPARSE_MIN_AGENTS
+        and isinstance(gsec, dict)
+        and "knn" in gsec
+        and isinstance(fsec, dict)
+        and fsec.get("pairs") == "graph"
+        and "distances" not in fsec
+    )
+
+
+def _generated_count(ob) -> int:
+    """Obstacles one ``[[obstacles]]`` entry stands for (its ``count`` if a valid integer)."""
+    if isinstance(ob, dict) and "count" in ob:
+        c = ob["count"]
+        if isinstance(c, int) and not isinstance(c, bool) and c > 0:
+            return c
+    return 1
+
+
+def _generated_obstacles(ob: dict, where: str, dim: int, positions: np.ndarray) -> list:
+    centers, radius, big_r = generate_obstacles(ob, where, dim, positions)
+    return [
+        Obstacle(c, float(r), float(R), field=where)
+        for c, r, R in zip(centers, radius, big_r, strict=True)
+    ]
+
+
+def _sparse_parts(gsec: dict, points: np.ndarray):
+    """The :class:`SparseGraph` (kNN of the template) and :class:`SparseFormation`."""
+    for key in ("adjacency", "edges", "kind"):
+        if key in gsec:
+            raise ScenarioError(
+                "graph", f"give exactly one of adjacency, edges, kind or knn (got {key}, knn)"
+            )
+    k, symmetric, weight = _knn_options(gsec)
+    indptr, cols = knn_edges(points, k, symmetric)
+    graph = SparseGraph(indptr, cols, np.full(cols.size, weight), symmetric=symmetric)
+    h = template_distances(points, graph.rows, graph.indices, "formation.template")
+    return graph, SparseFormation(points, h)
+
+
+def _check_sparse_supported(time, protocol, actuator, reference, collision_distance, dim):
+    """Refuse what the sparse engine cannot run (:mod:`formsim.backends.sparse`), by key."""
+    why = "is stored sparsely (more than 1000 agents, graph.knn, formation.pairs = 'graph')"
+    if time.method != "rk4":
+        raise ScenarioError(
+            "time.method",
+            f"({time.method!r}) a scenario that {why} runs on the sparse engine, which "
+            "integrates with 'rk4' only; set time.method = 'rk4'",
+        )
+    if protocol.name != "paper" or not isinstance(protocol.kernel, str):
+        raise ScenarioError(
+            "protocol.name",
+            f"({protocol.name!r}) a scenario that {why} runs only the 'paper' protocol "
+            "with a named kernel",
+        )
+    if actuator.u_max is not None:
+        raise ScenarioError("actuator.u_max", f"saturation is not supported: the scenario {why}")
+    if reference is not None:
+        raise ScenarioError("reference", f"the reference term is not supported: the scenario {why}")
+    if collision_distance > 0:
+        raise ScenarioError(
+            "events.collision_distance",
+            f"agent-agent contact events are not supported: the scenario {why}; set it to 0",
+        )
+    if dim > 3:
+        raise ScenarioError("agents.dim", f"({dim}) the sparse engine runs d = 1, 2 or 3")
 
 
 def check_start(
@@ -919,6 +1151,75 @@ def check_start(
             f"agents {i} and {j} start "
             f"{dmin:.4g} apart, within events.collision_distance "
             f"({collision_distance:g}); spread them out",
+        )
+
+
+def check_start_sparse(
+    x: np.ndarray, obstacles, protocol: ProtocolConfig, formation, graph
+) -> None:
+    """:func:`check_start` for a scenario stored sparsely, in ``O(N k + m log N)``.
+
+    The same refusals and messages (collision_distance is 0 there), with the nearest pair
+    from ``scipy.spatial.cKDTree`` instead of all pairs, obstacles against the agents
+    within their detection radius, and the formation overflow on the graph's edges only.
+    """
+    from scipy.spatial import cKDTree
+
+    n = x.shape[0]
+    tree = cKDTree(x)
+    if obstacles:
+        centers = np.array([ob.center for ob in obstacles])
+        near, who = tree.query(centers, k=1)
+        for k, ob in enumerate(obstacles):
+            if near[k] <= ob.radius:
+                i = int(who[k])
+                raise ScenarioError(
+                    f"agents.positions[{i}]",
+                    f"agent {i} starts inside "
+                    f"obstacles[{k}] (distance {near[k]:.4g} <= radius {ob.radius:g});"
+                    " move it out or shrink the obstacle",
+                )
+        inside = tree.query_ball_point(centers, [ob.detection_radius for ob in obstacles])
+        for k, ob in enumerate(obstacles):
+            if inside[k]:
+                idx = np.sort(np.asarray(inside[k], dtype=np.int64))
+                try:
+                    _check_obstacle_barrier(x[idx], k, ob, protocol.gamma)
+                except ScenarioError as exc:  # name the agent by its index in x
+                    j = int(exc.field.split("[")[1].rstrip("]"))
+                    i = int(idx[j])
+                    reason = exc.reason.replace(f"agent {j} ", f"agent {i} ", 1)
+                    raise ScenarioError(f"agents.positions[{i}]", reason) from None
+    if n < 2:
+        return
+    dist, nb = tree.query(x, k=2)
+    i = int(np.argmin(dist[:, 1]))
+    j = int(nb[i, 1])
+    if dist[i, 1] == 0:
+        raise ScenarioError(
+            "agents.positions",
+            f"agents {min(i, j)} and {max(i, j)} "
+            "start at the same point, where the formation potential is "
+            "infinite; move one of them",
+        )
+    kernel = KERNELS[protocol.kernel]()
+    rows, cols, h = graph.rows, graph.indices, formation.edge_distances
+    diff = x[rows] - x[cols]
+    s = np.einsum("ij,ij->i", diff, diff)
+    with np.errstate(all="ignore"):
+        phi = kernel.value(s, h)
+        grad = 2.0 * np.abs(kernel.ds(s, h)) * np.sqrt(s)
+        a = protocol.a
+        ok = np.isfinite(phi) & np.isfinite(a * phi) & np.isfinite(grad) & np.isfinite(a * grad)
+    bad = np.flatnonzero(~ok & (s > 0))
+    if bad.size:
+        p = int(bad[0])
+        i, j = int(rows[p]), int(cols[p])
+        raise ScenarioError(
+            "agents.positions",
+            f"agents {min(i, j)} and {max(i, j)} start {np.sqrt(s[p]):.3g} m apart "
+            f"(h = {h[p]:g} m), where the formation potential of eq. (9) "
+            "or its gradient overflows; spread them out",
         )
 
 

@@ -16,6 +16,7 @@ __all__ = [
     "SCHEMA",
     "GENERATOR_KEYS",
     "VELOCITY_GENERATOR_KEYS",
+    "TEMPLATE_GENERATOR_KEYS",
     "set_dotted",
     "check_keys",
     "unknown_key",
@@ -35,7 +36,14 @@ SCHEMA: dict[str, Any] = {
         "max_steps": None,
     },
     "agents": {"positions": None, "velocities": None, "count": None, "dim": None, "seed": None},
-    "graph": {"adjacency": None, "edges": None, "kind": None, "weight": None},
+    "graph": {
+        "adjacency": None,
+        "edges": None,
+        "kind": None,
+        "knn": None,
+        "symmetric": None,
+        "weight": None,
+    },
     "formation": {
         "distances": None,
         "template": None,
@@ -54,13 +62,33 @@ SCHEMA: dict[str, Any] = {
         **{proto: dict.fromkeys(opts) for proto, opts in PROTOCOL_OPTIONS.items()},
     },
     "actuator": {"u_max": None, "saturation": None},
-    "obstacles": [{"center": None, "radius": None, "detection_radius": None}],
+    "obstacles": [
+        {
+            "center": None,
+            "radius": None,
+            "detection_radius": None,
+            "count": None,
+            "region": None,
+            "clearance": None,
+            "seed": None,
+        }
+    ],
     "reference": {"velocity": None, "times": None, "gain": None, "agents": None},
     "events": {"collision_distance": None},
     "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
 }
-#: The keys of a generator table of ``agents.positions``: a box, or around the formation.
-GENERATOR_KEYS = {"box": None, "around": None, "noise": None, "center": None}
+#: The keys of a generator table of ``agents.positions``: a box, a jittered grid, or around
+#: the formation.
+GENERATOR_KEYS = {
+    "box": None,
+    "around": None,
+    "grid": None,
+    "jitter": None,
+    "noise": None,
+    "center": None,
+}
+#: The keys of a generator table of ``formation.template``: a jittered grid with its own seed.
+TEMPLATE_GENERATOR_KEYS = {"grid": None, "jitter": None, "seed": None}
 #: The keys of a generator table of ``agents.velocities``: a velocity distribution, so only
 #: a box (uniform); ``around`` would turn the formation's positions into velocities.
 VELOCITY_GENERATOR_KEYS = {"box": None}
