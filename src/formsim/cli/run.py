@@ -107,8 +107,13 @@ def run_one(
         echo(f"  formation_error       {m['formation_error']:.6g} m")
         echo(f"  velocity_disagreement {m['velocity_disagreement']:.6g} m/s")
         echo(f"  convergence_time      {'never' if conv is None else f'{conv:.3f} s'}")
-        if m["min_obstacle_clearance"]:
-            clear = ", ".join(f"{c:.4g}" for c in m["min_obstacle_clearance"])
+        cl = m["min_obstacle_clearance"]
+        if cl and len(cl) > 8:  # a large swarm's field: the closest approach, not 1,000 numbers
+            known = [c for c in cl if c is not None]
+            low = f"{min(known):.4g} m" if known else "null"
+            echo(f"  min_obstacle_clearance {low} (the least over {len(cl)} obstacles)")
+        elif cl:
+            clear = ", ".join(f"{c:.4g}" for c in cl)
             echo(f"  min_obstacle_clearance [{clear}] m")
         claims = " ".join(
             f"{k}={'yes' if c['holds'] else 'no'}" + ("" if c["tested"] else "(vacuous)")

@@ -3,10 +3,12 @@
 A run of 100,000 agents cannot be drawn agent by agent as the standard figures
 (:mod:`formsim.outputs.plotting`) are. These draw
 
-* ``paths.png``: every agent's final position as a dot (rasterised), the obstacles, and
-  the paths through the stored samples of :data:`SAMPLE_AGENTS` agents drawn with a
-  seeded generator (:func:`agent_sample`, said in the title); in 2-D the plane, in 3-D
-  its first two coordinates;
+* ``paths.png``: left, every agent's final position as a dot (rasterised), the obstacle
+  centres and :data:`SAMPLE_AGENTS` agents drawn with a seeded generator
+  (:func:`agent_sample`, said in the title); right, a window of ``2 ZOOM_HALF`` m around
+  the sampled agent nearest the swarm's centre, with the paths (through the stored
+  samples) of every agent that starts in it and the obstacles at scale; in 3-D the first
+  two coordinates;
 * ``errors.png``: the formation error over the graph's edges, the velocity disagreement
   and ``V`` of eq. (17) at the stored samples.
 
@@ -27,6 +29,8 @@ __all__ = ["SAMPLE_AGENTS", "SAMPLE_SEED", "agent_sample", "save_swarm_figures"]
 SAMPLE_AGENTS = 200
 #: Seed of the agent sample (through ``numpy.random.SeedSequence``).
 SAMPLE_SEED = 0
+#: Half the side of the zoomed window of ``paths.png``, m.
+ZOOM_HALF = 4.0
 
 
 def agent_sample(n: int, size: int = SAMPLE_AGENTS, seed: int = SAMPLE_SEED) -> np.ndarray:
@@ -44,39 +48,53 @@ def _figure(figsize):
 
 
 def _paths(result):
-    from matplotlib.patches import Circle
+    from matplotlib.patches import Circle, Rectangle
 
     sc = result.scenario
     n = sc.n
     idx = agent_sample(n)
-    x = result.x
-    final = result.event.x if result.event is not None else x[-1]
-    fig = _figure((8.0, 7.0))
-    ax = fig.add_subplot()
-    ax.scatter(
-        final[:, 0],
-        final[:, 1] if sc.dim > 1 else np.zeros(n),
-        s=0.2,
-        c="0.6",
-        linewidths=0,
-        rasterized=True,
-        label=f"all {n:,} agents at t = {result.metrics['t_final']:g} s",
-    )
-    for k, ob in enumerate(sc.obstacles):
-        label = f"{len(sc.obstacles)} obstacles" if k == 0 else None
-        ax.add_patch(Circle(ob.center[:2], ob.radius, color="tab:red", lw=0, label=label))
-    ys = x[:, idx, 1] if sc.dim > 1 else np.zeros((x.shape[0], idx.size))
-    ax.plot(x[:, idx, 0], ys, lw=0.8, color="tab:blue")
-    ax.plot(x[0, idx, 0], ys[0], "o", ms=2, color="tab:blue", label="sample: start")
-    ax.plot(x[-1, idx, 0], ys[-1], "s", ms=2, color="navy", label="sample: end")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="upper right", fontsize=8, markerscale=3)
-    ax.set_title(
-        f"{sc.name}: paths of {idx.size} of {n:,} agents (seeded sample, seed {SAMPLE_SEED}), "
-        f"{result.t.size} stored samples",
+    x = result.x if sc.dim > 1 else np.concatenate([result.x, np.zeros_like(result.x)], -1)
+    final = x[-1]
+    fig = _figure((12.0, 6.2))
+    over, zoom = fig.subplots(1, 2)
+    over.scatter(final[:, 0], final[:, 1], s=0.2, c="0.6", linewidths=0, rasterized=True)
+    centers = np.array([ob.center[:2] for ob in sc.obstacles]).reshape(-1, 2)
+    over.plot(centers[:, 0], centers[:, 1], ".", ms=3, color="tab:red", label="obstacle centres")
+    over.plot(final[idx, 0], final[idx, 1], "s", ms=2, color="navy", label="seeded sample")
+    # The zoom: a window of ZOOM_HALF around the sample agent nearest the centre of the swarm.
+    mid = final.mean(axis=0)
+    c = final[idx[np.argmin(np.linalg.norm(final[idx] - mid, axis=1))]]
+    lo, hi = c - ZOOM_HALF, c + ZOOM_HALF
+    over.add_patch(Rectangle(lo, *(hi - lo), fill=False, color="k", lw=1.0, label="zoom (right)"))
+    over.set_aspect("equal")
+    over.set_title(f"all {n:,} agents at t = {result.metrics['t_final']:g} s", fontsize=9)
+    over.legend(loc="upper right", fontsize=7, markerscale=3)
+    inside = np.flatnonzero(((x[0] >= lo) & (x[0] <= hi)).all(axis=1))
+    zoom.plot(x[:, inside, 0], x[:, inside, 1], lw=0.8, color="tab:blue")
+    zoom.plot(x[0, inside, 0], x[0, inside, 1], "o", ms=2, color="tab:blue", label="start")
+    zoom.plot(x[-1, inside, 0], x[-1, inside, 1], "s", ms=2, color="navy", label="end")
+    for ob in sc.obstacles:
+        if np.all(np.abs(ob.center[:2] - c) <= ZOOM_HALF + ob.detection_radius):
+            zoom.add_patch(Circle(ob.center[:2], ob.radius, color="tab:red", lw=0))
+            zoom.add_patch(
+                Circle(ob.center[:2], ob.detection_radius, fill=False, color="tab:red", ls=":")
+            )
+    zoom.set_xlim(lo[0], hi[0])
+    zoom.set_ylim(lo[1], hi[1])
+    zoom.set_aspect("equal")
+    zoom.legend(loc="upper right", fontsize=7)
+    zoom.set_title(
+        f"paths of the {inside.size} agents in a {2 * ZOOM_HALF:g} m window (obstacles red, "
+        "detection radius dotted)",
         fontsize=9,
+    )
+    for ax in (over, zoom):
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)" if sc.dim > 1 else "(1-D)")
+    fig.suptitle(
+        f"{sc.name}: {idx.size} of {n:,} agents marked (seeded sample, seed {SAMPLE_SEED}); "
+        f"paths through the {result.t.size} stored samples",
+        fontsize=10,
     )
     return fig
 
