@@ -135,18 +135,18 @@ def test_params_layout():
 
 def test_unsupported_raise_not_implemented():
     sc = load_scenario("paper-a")
+    # A user kernel numba cannot compile (saturation and compilable user kernels are
+    # compiled: tests/test_backend_filters.py).
     user = dataclasses.replace(
         sc,
         protocol=dataclasses.replace(
-            sc.protocol, kernel=UserKernel(lambda s, h: s, lambda s, h: 1.0 + 0 * s)
+            sc.protocol, kernel=UserKernel(lambda s, h: s, lambda s, h: repr(s) and s)
         ),
     )
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(user)
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(_paper(protocol__name="linear-consensus"))
-    with pytest.raises(NotImplementedError):
-        C.params_from_scenario(_paper(actuator__u_max=5.0))
     with pytest.raises(NotImplementedError):
         C.solve_compiled(sc, output_grid(1.0, 0.1), _state(sc), "scipy:RK45", dt=0.1)
 

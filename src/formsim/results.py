@@ -56,7 +56,9 @@ class Result:
         See :func:`formsim.metrics.compute_metrics`.
     event : EventInfo or None
     stats : dict
-        Solver counters: ``nfev``, ``nsteps``, ``nrejected``, ``method``, ``wall_time``.
+        Solver counters: ``nfev``, ``nsteps``, ``nrejected``, ``method``, ``wall_time``;
+        ``backend`` (``"numba"`` or ``"numpy"``, the engine that ran) and ``fallback``
+        (why ``backend="auto"`` ran numpy, else None).
     u_nominal : ndarray, shape (T, n, d)
         The protocol's input before actuator saturation or the CBF filter (the sum of
         ``u_terms``); equal to ``u`` when neither applies.

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .backends import BACKENDS, compile_count, select_backend
+from .backends import BACKENDS, compile_count, compiled_supported, select_backend
 from .checks import describe, integer, real_array
 from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
@@ -67,8 +67,10 @@ def simulate(
     backend : {"auto", "numba", "numpy"}
         ``"numba"``: the compiled right-hand side and integrator loop; ``"numpy"``: the
         readable reference; ``"auto"`` (default): numba where it applies (the paper
-        protocol without saturation, methods rk4 and dopri5), else numpy. Both give
-        the same result to rounding (tested to 1e-10).
+        protocol, with or without saturation, with a named kernel or a user kernel numba
+        compiles, methods rk4 and dopri5; :func:`formsim.backends.compiled_supported`),
+        else numpy, the reason in ``stats["fallback"]``. Both give the same result to
+        rounding (tested to 1e-10).
     progress
         Called with the simulated time after every accepted step (numpy backend); the
         compiled loop reports from its waiting thread, about 20 times a second after the
@@ -153,6 +155,8 @@ def simulate(
     # A first run compiles the kernels, a first call in a process loads them from numba's
     # cache: both count in the wall time, so say which happened ("compiled", "loaded", None).
     result.stats["compiled"] = compiled
+    # Why "auto" ran the numpy reference (None when it ran compiled or numpy was asked for).
+    result.stats["fallback"] = compiled_supported(scenario) if backend == "auto" else None
     return result
 
 

@@ -23,16 +23,39 @@ BACKENDS = ("auto", "numba", "numpy")
 
 
 def compiled_supported(scenario: Scenario) -> str | None:
-    """``None`` if the numba backend runs this scenario, else the reason it cannot."""
+    """``None`` if the numba backend runs this scenario, else the reason it cannot.
+
+    Compiled: the paper protocol (eq. 16) with a named kernel or a
+    :class:`~formsim.model.potentials.UserKernel` whose ``ds`` numba compiles, with or
+    without actuator saturation (``u_max``), methods rk4 and dopri5. A user kernel is
+    compiled here, once per callable (:func:`formsim.backends.filters.user_kernel`).
+    """
     p = scenario.protocol
     if p.name != "paper":
         return f"protocol {p.name!r} (only 'paper' is compiled)"
-    if scenario.actuator.u_max is not None:
-        return "actuator saturation"
     if not isinstance(p.kernel, str):
-        return "a user kernel"
+        why = _kernel_unsupported(p.kernel)
+        if why is not None:
+            return why
     if scenario.time.method not in ("rk4", "dopri5"):
         return f"method {scenario.time.method!r} (only rk4 and dopri5 are compiled)"
+    return None
+
+
+def _kernel_unsupported(kernel) -> str | None:
+    """Why the compiled backend cannot run a kernel object, or None."""
+    from ..model.potentials import KERNELS, UserKernel
+
+    if type(kernel) is KERNELS.get(getattr(kernel, "name", None)):
+        return None  # a named kernel's instance: its code
+    if not isinstance(kernel, UserKernel):
+        return f"kernel {kernel!r} (a Kernel subclass; wrap its value and ds in a UserKernel)"
+    from .filters import user_kernel  # imports numba; compiles the user's ds once
+
+    try:
+        user_kernel(kernel)
+    except NotImplementedError as exc:
+        return str(exc)
     return None
 
 

@@ -93,6 +93,7 @@ from ..integrate.events import EventRecord
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
 from ._cache import stamp
+from .filters import SAT_CODES, SAT_NONE, USER_KERNEL, kernel_code, pairs_user, saturate_block
 
 __all__ = [
     "CompiledParams",
@@ -206,6 +207,10 @@ class CompiledParams(NamedTuple):
     obs_c: np.ndarray
     has_obstacle_event: bool
     has_agent_event: bool
+    # filters (backends/filters.py): saturation post-pass and a user kernel's ds
+    sat_mode: int
+    u_max: float
+    user_ds: object
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -224,18 +229,19 @@ def params_from_scenario(scenario) -> CompiledParams:
         actuator saturation, or a kernel other than ``log-inverse-square`` and
         ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
     """
-    from ..model.potentials import KERNEL_CODES, KERNELS, get_kernel
+    from ..model.potentials import get_kernel
 
     p = scenario.protocol
     if p.name != "paper":
         raise NotImplementedError(f"compiled backend: protocol {p.name!r} is not compiled")
     act = getattr(scenario, "actuator", None)
+    sat_mode, u_max = SAT_NONE, 0.0
     if act is not None and act.u_max is not None:
-        raise NotImplementedError("compiled backend: actuator saturation is not compiled")
-    kernel = get_kernel(p.kernel)
-    if type(kernel) is not KERNELS.get(kernel.name):  # a user kernel, or a subclass
-        raise NotImplementedError(f"compiled backend: kernel {kernel!r} is not compiled")
-    code = KERNEL_CODES[kernel.name]
+        sat_mode, u_max = SAT_CODES[act.saturation], float(act.u_max)
+    try:
+        code, user_ds = kernel_code(get_kernel(p.kernel))
+    except NotImplementedError as exc:
+        raise NotImplementedError(f"compiled backend: {exc}") from None
     n, d = int(scenario.n), int(scenario.dim)
     off = ~np.eye(n, dtype=bool)
     adj = _f64(scenario.graph.adjacency)
@@ -310,6 +316,9 @@ def params_from_scenario(scenario) -> CompiledParams:
         obs_c,
         m > 0,
         bool(dmin > 0 and n > 1),
+        sat_mode,
+        u_max,
+        user_ds,
     )
 
 
@@ -463,7 +472,9 @@ def _formation_block(i0, i1, X, F, S, p):
             F[k, i] = 0.0
     if n < 2:
         return
-    if d == 2:
+    if kernel == USER_KERNEL:
+        pairs_user(X, F, S, hT, awT, wst, i0, i1, n, d, p.user_ds)
+    elif d == 2:
         _pairs2(X, F, hT, awT, wst, i0, i1, n, kernel)
     elif d == 3:
         _pairs3(X, F, hT, awT, wst, i0, i1, n, kernel)
@@ -581,6 +592,9 @@ def _rhs_ws(t, y, p, ws, out):
     _prologue(t, y, X, Vr, p)
     _formation_block(0, p.n, X, F, S, p)
     _local_block(0, p.n, y, F, Fv, Fo, Vr, out, p)
+    # filters (backends/filters.py): after the law, over all agents
+    if p.sat_mode != SAT_NONE:
+        saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
 
 
 @njit(parallel=True, **_JIT)
@@ -598,6 +612,9 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
         i1 = min(n, i0 + cs)
         _formation_block(i0, i1, X, F, S, p)
         _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p)
+    # filters (backends/filters.py): after the law, over all agents
+    if p.sat_mode != SAT_NONE:
+        saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
 
 
 @njit(inline="always", **_JIT)
