@@ -44,9 +44,11 @@ right-hand side is one dispatcher (:func:`_rhs_ws`, its three blocks inlined), t
 integration loop another (:func:`_run`), and :func:`_solve_one` wraps the allocations.
 The kernels allocate nothing and are compiled without reference counting (``_HOT``). The
 threaded right-hand side is only compiled when first used: :func:`_fun` branches on
-``nch is None``, which numba prunes at compile time. Nothing is a first-class function
-(the kernel is an integer code, branched on outside the inner loops) and nothing is
-recursive (numba cannot cache it). Cold cache on this machine: about 2 s for
+``nch is None``, which numba prunes at compile time. A named kernel is an integer code,
+branched on outside the inner loops; only a user kernel's ``ds`` is a first-class
+function (a ``cfunc`` in ``CompiledParams.user_ds``, :mod:`formsim.backends.filters`), and
+the named kernels carry a fixed dummy of its type, so the params' numba type, and with it
+every cached kernel, is the same for all. Nothing is recursive (numba cannot cache it). Cold cache on this machine: about 2 s for
 :func:`rhs`, 16 s for the first :func:`solve_compiled`, 9 s more for the batch, 14 s
 more for the threaded path; a warm cache loads in well under a second.
 
@@ -174,7 +176,10 @@ class CompiledParams(NamedTuple):
     layouts the kernels read: ``awT[j, i] = 2 a w_ij`` (one row of ``2a`` for
     pairs="all"), ``hT[j, i] = h_ij`` with 1 on the diagonal, the adjacency in CSR form
     (``adj_ptr``, ``adj_idx``, ``adj_val``), obstacle constants, and the reference
-    schedule (``ref_times`` empty for a constant ``ref_velocity[0]``).
+    schedule (``ref_times`` empty for a constant ``ref_velocity[0]``). The third
+    (:mod:`formsim.backends.filters`): saturation code ``sat_mode`` (0 none, 1 norm,
+    2 component) with ``u_max`` (m/s²), and ``user_ds``, the compiled ``∂φ/∂s`` of a user
+    kernel (a fixed dummy for the named kernels).
     """
 
     n: int
@@ -221,13 +226,16 @@ def _f64(a, shape=None) -> np.ndarray:
 def params_from_scenario(scenario) -> CompiledParams:
     """:class:`CompiledParams` for ``scenario`` (the paper protocol, eq. 16).
 
+    With actuator saturation (``sat_mode``, ``u_max``) and a named kernel (its code) or a
+    :class:`~formsim.model.potentials.UserKernel` (code ``filters.USER_KERNEL``, its
+    compiled ``ds`` in ``user_ds``).
+
     Raises
     ------
     NotImplementedError
         For anything the compiled backend does not cover, so that the caller falls
-        back to numpy: a protocol other than plain ``paper`` (rivals, ``+cbf``),
-        actuator saturation, or a kernel other than ``log-inverse-square`` and
-        ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
+        back to numpy: a protocol other than plain ``paper`` (rivals, ``+cbf``), a user
+        kernel numba cannot compile, or another ``Kernel`` subclass.
     """
     from ..model.potentials import get_kernel
 
