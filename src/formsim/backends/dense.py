@@ -48,9 +48,10 @@ threaded right-hand side is only compiled when first used: :func:`_fun` branches
 branched on outside the inner loops; only a user kernel's ``ds`` is a first-class
 function (a ``cfunc`` in ``CompiledParams.user_ds``, :mod:`formsim.backends.filters`), and
 the named kernels carry a fixed dummy of its type, so the params' numba type, and with it
-every cached kernel, is the same for all. Nothing is recursive (numba cannot cache it). Cold cache on this machine: about 2 s for
-:func:`rhs`, 16 s for the first :func:`solve_compiled`, 9 s more for the batch, 14 s
-more for the threaded path; a warm cache loads in well under a second.
+every cached kernel, is the same for all. Nothing is recursive (numba cannot cache it).
+Cold cache on this machine: about 2 s for :func:`rhs`, 16 s for the first
+:func:`solve_compiled`, 9 s more for the batch, 14 s more for the threaded path; a warm
+cache loads in well under a second.
 
 numba's cache
 -------------
