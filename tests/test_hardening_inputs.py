@@ -373,11 +373,13 @@ def test_the_memory_estimate_bounds_the_measured_peak():
 
 
 def test_numpy_path_hangs_are_refused_up_front():
-    # 2,000 agents with a complete graph, 1,000 with scipy:Radau, 3,000 under Olfati-Saber:
-    # each used to run for many minutes on the numpy path. Since the pair arrays go over
-    # blocks of samples, the work budget (not the memory budget) refuses them.
+    # 2,000 agents under the CBF filter, 1,000 with scipy:Radau, 3,000 under Olfati-Saber:
+    # each would run for many minutes on the numpy path. Since the pair arrays go over
+    # blocks of samples, the work budget (not the memory budget) refuses them. (2,000
+    # saturated agents used to be refused too; saturation is compiled now.)
+    scenario_from_dict(_swarm(2000, actuator={"u_max": 5.0}))
     cases = [
-        _swarm(2000, actuator={"u_max": 5.0}),
+        _swarm(2000, protocol={"name": "paper+cbf"}),
         _swarm(1000, time={"method": "scipy:Radau"}),
         _swarm(3000, protocol={"name": "olfati-saber"}),
     ]
