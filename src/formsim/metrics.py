@@ -1,7 +1,15 @@
-"""Metrics of a run, and the claims C1-C5 of Theorem 1 (docs/equations.md §9), with numbers."""
+"""Series and metrics of a run, and the claims C1-C5 of Theorem 1 (docs/equations.md §9).
+
+Two steps: a :class:`Series` holds per-sample quantities (inputs by term, ``V`` and
+``dV/dt``, errors, distances, clearances); :func:`metrics_from_series` reduces it to the
+numbers of :data:`METRICS` and the claims. :func:`series_numpy` is the readable reference
+of the series; :mod:`formsim.backends.series` is its compiled twin.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,9 +21,14 @@ __all__ = [
     "CLAIMS",
     "Metric",
     "metric_label",
+    "Series",
+    "series_numpy",
+    "metrics_from_series",
     "compute_metrics",
     "formation_error_series",
     "velocity_disagreement_series",
+    "min_pair_distance_series",
+    "max_norm_series",
 ]
 
 
@@ -127,29 +140,48 @@ def velocity_disagreement_series(v: np.ndarray) -> np.ndarray:
     return np.linalg.norm(v - v.mean(axis=1, keepdims=True), axis=-1).max(axis=1)
 
 
-def _min_pair_distance(x: np.ndarray) -> float | None:
+def min_pair_distance_series(x: np.ndarray) -> np.ndarray:
+    """``min_{i<j} ||x_i - x_j||`` per sample; ``x`` is ``(T, n, d)`` -> ``(T,)`` (inf if n < 2).
+
+    In blocks of samples and agent rows of at most :data:`PAIR_BUDGET` bytes.
+    """
     T, n, d = x.shape
+    out = np.full(T, np.inf)
     if n < 2:
-        return None
+        return out
     if T * n * n * d * 8 <= PAIR_BUDGET:
         i, j = np.triu_indices(n, 1)
-        return float(np.linalg.norm(x[..., i, :] - x[..., j, :], axis=-1).min())
-    best = np.inf
+        return np.linalg.norm(x[..., i, :] - x[..., j, :], axis=-1).min(axis=-1)
     for ts, rs in _pair_blocks(T, n, d):
         diff = x[ts, rs, None, :] - x[ts, None, :, :]  # rows i against every j
         dist = np.linalg.norm(diff, axis=-1)
         upper = np.arange(n)[None, :] > np.arange(n)[rs, None]  # the pairs j > i
         if upper.any():
-            best = min(best, float(dist[:, upper].min()))
-    return best
+            out[ts] = np.minimum(out[ts], dist[:, upper].min(axis=-1))
+    return out
+
+
+def _min_pair_distance(x: np.ndarray) -> float | None:
+    """``min`` over samples and pairs of ``||x_i - x_j||``, or None if ``n < 2``."""
+    return None if x.shape[1] < 2 else float(min_pair_distance_series(x).min())
+
+
+def max_norm_series(u: np.ndarray) -> np.ndarray:
+    """``max_i ||u_i||`` per sample, ``(T, n, d)`` -> ``(T,)``; without overflow where ``u``
+    is finite (a sample whose squares overflow is taken again through ``hypot``)."""
+    peak = np.linalg.norm(u, axis=-1).max(axis=-1)
+    over = np.isinf(peak) & np.isfinite(u).all(axis=(1, 2))  # the squares overflowed
+    if over.any():
+        uk = u[over]
+        peak[over] = (np.hypot.reduce(uk, axis=-1) if u.shape[-1] > 1 else np.abs(uk)[..., 0]).max(
+            axis=-1
+        )
+    return peak
 
 
 def _max_norm(u: np.ndarray) -> float:
     """``max ||u_i||`` over samples and agents; without overflow where ``u`` is finite."""
-    peak = float(np.linalg.norm(u, axis=-1).max())
-    if np.isinf(peak) and np.isfinite(u).all():  # the squares overflowed, not the norm
-        peak = float(np.hypot.reduce(u, axis=-1).max() if u.shape[-1] > 1 else np.abs(u).max())
-    return peak
+    return float(max_norm_series(u).max())
 
 
 def _finite(value):
@@ -162,31 +194,212 @@ def _claim(holds: bool, value, note: str, tested: bool = True) -> dict:
     return {"holds": bool(holds), "value": val, "note": note, "tested": bool(tested)}
 
 
-def compute_metrics(
+@dataclass(frozen=True, eq=False)
+class Series:
+    """Per-sample quantities of one run: what :func:`metrics_from_series` reduces.
+
+    Every field is ``O(T n d)`` or ``O(T m)`` (no pair arrays), so a large-swarm engine can
+    fill it too. :func:`series_numpy` is the readable reference;
+    :func:`formsim.backends.series.series_compiled` fills the same fields (tested to 1e-10).
+
+    Attributes
+    ----------
+    u_terms : Mapping[str, ndarray]
+        Each protocol term's input, ``(T, n, d)`` in m/s²; they sum to ``u_nominal``.
+    u_nominal : ndarray, shape (T, n, d)
+        The protocol's input before saturation or the CBF filter (m/s²).
+    u : ndarray, shape (T, n, d)
+        The applied input (m/s²); the same array as ``u_nominal`` when no filter applies.
+    lyapunov : ndarray, shape (T,)
+        ``V`` of eq. (17) (m²/s²).
+    lyapunov_rate : ndarray, shape (T,), or None
+        ``dV/dt`` (m²/s³), exact from the terms (docs/equations.md §9):
+        ``Σ_i v_i · (u_i - g_i)`` where ``g`` is the part of the input that is ``-∇_x V``.
+        Paper protocol: ``g = u^x + u^o`` (formation and obstacle terms), so the value is
+        ``Σ_i v_i · ((u_i - u_i^nom) + u_i^v [+ u_i^r])``; it is the derivative of ``V``
+        when the pair weights are symmetric (``pairs="all"``, or an undirected graph).
+        Rival protocols (measured by the paper's ``V``): ``g`` is the paper's formation
+        and obstacle terms, evaluated beside the rival's. ``None`` where not computed
+        (:func:`compute_metrics` from bare arrays, or a protocol without the paper's ``V``).
+    formation_error : ndarray, shape (T,)
+        ``max_{i,j} | ||x_i - x_j|| - h_ij |`` (m).
+    velocity_disagreement : ndarray, shape (T,)
+        ``max_i ||v_i - mean_j v_j||`` (m/s).
+    min_pair_distance : ndarray, shape (T,)
+        ``min_{i<j} ||x_i - x_j||`` (m); inf with one agent.
+    clearance : ndarray, shape (T, m)
+        Per obstacle, ``min_i δ_ik - r_k`` (m).
+    control_norm2 : ndarray, shape (T,)
+        ``Σ_i ||u_i||²`` of the applied input (m²/s⁴).
+    max_control : ndarray, shape (T,)
+        ``max_i ||u_i||`` of the applied input (m/s²), without overflow where ``u`` is finite.
+    inside_zone : ndarray of bool, shape (T,)
+        Whether some agent is within some obstacle's detection radius (``δ_ik <= R_k``).
+    finite : ndarray of bool, shape (T,)
+        Whether every term, ``u_nominal``, ``u`` and ``V`` is finite at the sample.
+    """
+
+    u_terms: Mapping[str, np.ndarray]
+    u_nominal: np.ndarray
+    u: np.ndarray
+    lyapunov: np.ndarray
+    lyapunov_rate: np.ndarray | None
+    formation_error: np.ndarray
+    velocity_disagreement: np.ndarray
+    min_pair_distance: np.ndarray
+    clearance: np.ndarray
+    control_norm2: np.ndarray
+    max_control: np.ndarray
+    inside_zone: np.ndarray
+    finite: np.ndarray
+
+    def head(self, k: int) -> Series:
+        """The first ``k`` samples (views)."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            val = getattr(self, f.name)
+            if isinstance(val, Mapping):
+                val = {name: arr[:k] for name, arr in val.items()}
+            elif val is not None:
+                val = val[:k]
+            fields[f.name] = val
+        if self.u is self.u_nominal:  # keep them one array
+            fields["u"] = fields["u_nominal"]
+        return Series(**fields)
+
+
+def _state_series(scenario, x, v, u) -> dict:
+    """The fields of :class:`Series` that depend on the states and ``u`` only."""
+    m = len(scenario.obstacles)
+    clear = np.empty((x.shape[0], m))
+    inside = np.zeros(x.shape[0], dtype=bool)
+    for k, ob in enumerate(scenario.obstacles):
+        c = ob.clearance(x)
+        clear[:, k] = c.min(axis=1)
+        inside |= (c + ob.radius <= ob.detection_radius).any(axis=1)
+    return {
+        "formation_error": formation_error_series(x, scenario.formation.distances),
+        "velocity_disagreement": velocity_disagreement_series(v),
+        "min_pair_distance": min_pair_distance_series(x),
+        "clearance": clear,
+        "control_norm2": (u * u).sum(axis=(1, 2)),
+        "max_control": max_norm_series(u),
+        "inside_zone": inside,
+    }
+
+
+def _energy_terms(protocol):
+    """``(terms, gradient)``: the protocol's terms, and the terms that are ``-∇_x V`` of
+    eq. (17) (the paper's formation and obstacle terms), or ``(terms, None)`` if its
+    ``V`` is not the paper's."""
+    inner = protocol
+    while hasattr(inner, "inner"):  # Saturated, CBFFilter: V and terms of the nominal law
+        inner = inner.inner
+    energy = getattr(inner, "_energy", inner)  # SumProtocol: measured by the paper's V
+    if not (hasattr(energy, "formation") and hasattr(energy, "obstacle")):
+        return protocol.terms, None
+    return protocol.terms, (energy.formation, energy.obstacle)
+
+
+def _inputs_block(protocol, x, v, t, filtered: bool):
+    """``(u_terms, u_nominal, u, V, dV/dt)`` of one block of samples (one call each)."""
+    terms, gradient = _energy_terms(protocol)
+    u_terms = {term.name: term(x, v, t) for term in terms}
+    u_nominal = sum(u_terms.values())
+    u = protocol.control(x, v, t) if filtered else u_nominal
+    lyap = protocol.lyapunov(x, v)
+    rate = None
+    if gradient is not None:
+        # u - (-∇V): the terms that are not -∇V, those of -∇V the protocol lacks taken off,
+        # and what the filter changed; never u - u^x - u^o (cancellation).
+        part = np.zeros_like(x)
+        for term in terms:
+            if not any(term is g for g in gradient):
+                part = part + u_terms[term.name]
+        for g in gradient:
+            if not any(term is g for term in terms):
+                part = part - g(x, v, t)
+        if filtered:
+            part = part + (u - u_nominal)
+        rate = np.einsum("...ik,...ik->...", v, part)
+    return u_terms, u_nominal, u, lyap, rate
+
+
+def series_numpy(scenario, protocol, t, x, v, filtered: bool) -> Series:
+    """The :class:`Series` of stored samples, in numpy (the readable reference).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    protocol : Protocol
+        The run's protocol (:func:`formsim.protocols.build_protocol`).
+    t : ndarray, shape (T,)
+    x, v : ndarray, shape (T, n, d)
+    filtered : bool
+        Whether a saturation or CBF filter makes ``u`` differ from ``u_nominal``.
+
+    Every term is evaluated per sample (leading axes broadcast). The terms broadcast
+    over all pairs, so blocks of samples bound the ``(samples, n, n, d)`` pair arrays
+    (:data:`formsim.scenario.budget.PAIR_BLOCK_BYTES`); a block's values are those of one
+    call over all its samples. Overflows are kept (inf, NaN): see ``finite``.
+    """
+    from .scenario.budget import pair_block
+
+    T, n, d = x.shape
+    chunk = pair_block(n, d)
+    with np.errstate(all="ignore"):
+        if T <= chunk:
+            u_terms, u_nominal, u, lyap, rate = _inputs_block(protocol, x, v, t, filtered)
+        else:
+            u_terms, u_nominal, lyap = {}, np.empty_like(x), np.empty(T)
+            u = np.empty_like(x) if filtered else u_nominal
+            rate = np.empty(T)
+            for lo in range(0, T, chunk):
+                sl = slice(lo, lo + chunk)
+                terms, un, uu, ly, ra = _inputs_block(protocol, x[sl], v[sl], t[sl], filtered)
+                for name, arr in terms.items():
+                    u_terms.setdefault(name, np.empty_like(x))[sl] = arr
+                u_nominal[sl] = un
+                if filtered:
+                    u[sl] = uu
+                lyap[sl] = ly
+                if ra is None:
+                    rate = None
+                else:
+                    rate[sl] = ra
+        finite = np.isfinite(lyap)
+        for arr in (*u_terms.values(), u_nominal, u):
+            finite &= np.isfinite(arr).all(axis=(1, 2))
+        states = _state_series(scenario, x, v, u)
+    return Series(u_terms, u_nominal, u, lyap, rate, finite=finite, **states)
+
+
+def metrics_from_series(
     scenario,
     t: np.ndarray,
-    x: np.ndarray,
-    v: np.ndarray,
-    u: np.ndarray,
-    lyapunov: np.ndarray,
+    series: Series,
     status: str,
     event=None,
+    extrema=None,
     overflowed: list | None = None,
 ) -> dict:
-    """All metrics of one run.
+    """All metrics of one run, and the claims C1-C5, from its :class:`Series`.
 
     Parameters
     ----------
     scenario : Scenario
     t : ndarray, shape (T,)
-    x, v, u : ndarray, shape (T, n, d)
-        Stored samples (all finite).
-    lyapunov : ndarray, shape (T,)
-        ``V`` of eq. (17) at the samples.
+        Sample times (s).
+    series : Series
+        Of the stored samples (all finite, but for metrics that overflow).
     status : str
         ``"ok"``, ``"collision"`` or ``"diverged"``.
     event : EventInfo or None
         Where the run stopped; its state counts for distances and clearances.
+    extrema : Mapping, optional
+        Minima over the run in continuous time, replacing those over the samples:
+        ``"min_agent_distance"`` (float) and/or ``"min_obstacle_clearance"`` (one float
+        per obstacle). The event state still counts, and a located obstacle contact is 0.
     overflowed : list, optional
         Gets the names of the metrics that overflowed (``"control_effort"``,
         ``"min_obstacle_clearance[1]"``, ...), which are ``None``.
@@ -194,18 +407,18 @@ def compute_metrics(
     Returns
     -------
     dict
-        The keys listed in the core issue (``formation_error``, ...,
-        ``claims``) plus ``t_final``. Values are finite floats, lists, ``None`` (not
-        applicable, e.g. never converged, or not finite: an overflow) or, for
-        ``claims``, dicts.
+        The keys of :data:`METRICS` (``formation_error``, ..., ``t_final``) and
+        ``claims``. Values are finite floats, lists, ``None`` (not applicable, e.g.
+        never converged, or not finite: an overflow) or, for ``claims``, dicts.
     """
     with np.errstate(over="ignore", invalid="ignore"):  # overflows become None below
-        metrics, clear, ef, ev, inside_zone, max_inc = _raw_metrics(
-            scenario, t, x, v, u, lyapunov, status, event
+        metrics, clear, inside_zone, max_inc = _raw_metrics(
+            scenario, t, series, status, event, extrema or {}
         )
+    ef, ev = series.formation_error, series.velocity_disagreement
     hit_obstacle = event is not None and event.obstacle is not None
     metrics["claims"] = _claims(
-        scenario, t, ef, ev, clear, inside_zone, lyapunov, max_inc, status, hit_obstacle
+        scenario, t, ef, ev, clear, inside_zone, series.lyapunov, max_inc, status, hit_obstacle
     )
     # Positions or speeds near the float range overflow squares and sums: such a metric
     # is not defined (None), never inf or NaN.
@@ -219,43 +432,75 @@ def compute_metrics(
     return metrics
 
 
-def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event):
-    """The metrics as computed, overflows (inf, NaN) included; see :func:`compute_metrics`."""
-    h = scenario.formation.distances
+def compute_metrics(
+    scenario,
+    t: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    u: np.ndarray,
+    lyapunov: np.ndarray,
+    status: str,
+    event=None,
+    overflowed: list | None = None,
+) -> dict:
+    """All metrics of one run from its stored samples: :func:`metrics_from_series` of
+    the series of ``x``, ``v``, ``u`` and ``lyapunov`` (``(T, n, d)``, ``(T,)``, all finite).
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        states = _state_series(scenario, x, v, u)
+    finite = np.ones(t.shape[0], dtype=bool)
+    series = Series({}, u, u, np.asarray(lyapunov), None, finite=finite, **states)
+    return metrics_from_series(scenario, t, series, status, event, overflowed=overflowed)
+
+
+def _raw_metrics(scenario, t, series: Series, status, event, extrema):
+    """The metrics as computed, overflows (inf, NaN) included; see :func:`metrics_from_series`."""
     ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
-    ef = formation_error_series(x, h)
-    ev = velocity_disagreement_series(v)
+    ef, ev = series.formation_error, series.velocity_disagreement
+    lyapunov = series.lyapunov
     ok = (ef < ftol) & (ev < vtol)
     conv = None
     if status == "ok" and ok[-1]:
         bad = np.flatnonzero(~ok)
         conv = float(t[0] if bad.size == 0 else t[bad[-1] + 1])
-    x_all = x if event is None else np.concatenate([x, event.x[None]], axis=0)
 
-    clear = [float(ob.clearance(x_all).min()) for ob in scenario.obstacles]
-    if event is not None and event.obstacle is not None:
-        clear[event.obstacle] = 0.0  # the located contact, δ = r up to root-finding error
-    inside_zone = np.zeros(x.shape[0], dtype=bool)
-    for ob in scenario.obstacles:
-        inside_zone |= (ob.clearance(x) + ob.radius <= ob.detection_radius).any(axis=1)
+    n_obs = len(scenario.obstacles)
+    if "min_obstacle_clearance" in extrema:
+        clear = [float(c) for c in extrema["min_obstacle_clearance"]]
+    else:
+        clear = [float(series.clearance[:, k].min()) for k in range(n_obs)]
+    if scenario.n < 2:
+        dmin = None
+    elif "min_agent_distance" in extrema:
+        dmin = float(extrema["min_agent_distance"])
+    else:
+        dmin = float(series.min_pair_distance.min())
+    if event is not None:  # the event's state counts too
+        xe = event.x[None]
+        for k, ob in enumerate(scenario.obstacles):
+            clear[k] = min(clear[k], float(ob.clearance(xe).min()))
+        if dmin is not None:
+            dmin = min(dmin, float(min_pair_distance_series(xe)[0]))
+        if event.obstacle is not None:
+            clear[event.obstacle] = 0.0  # the located contact, δ = r up to root-finding error
 
-    effort = float(np.trapezoid((u * u).sum(axis=(1, 2)), t)) if t.size > 1 else 0.0
+    effort = float(np.trapezoid(series.control_norm2, t)) if t.size > 1 else 0.0
     dv = np.diff(lyapunov)
     max_inc = float(dv.max()) if dv.size else 0.0
     metrics = {
         "formation_error": float(ef[-1]),
         "velocity_disagreement": float(ev[-1]),
         "convergence_time": conv,
-        "min_agent_distance": _min_pair_distance(x_all),
+        "min_agent_distance": dmin,
         "min_obstacle_clearance": clear,
         "control_effort": effort,
         "lyapunov_initial": float(lyapunov[0]),
         "lyapunov_final": float(lyapunov[-1]),
         "lyapunov_max_increase": max_inc,
-        "max_control": _max_norm(u),
+        "max_control": float(series.max_control.max()),
         "t_final": float(t[-1] if event is None else event.t),
     }
-    return metrics, list(clear), ef, ev, inside_zone, max_inc
+    return metrics, list(clear), series.inside_zone, max_inc
 
 
 def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstacle) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -14,11 +15,11 @@ from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
 from .integrate.driver import output_grid
 from .integrate.outcomes import Outcome
-from .metrics import compute_metrics
+from .metrics import Series, metrics_from_series, series_numpy
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
-from .scenario.budget import check_memory, check_work, output_samples, pair_block
+from .scenario.budget import check_memory, check_work, output_samples
 
 __all__ = ["simulate", "simulate_batch"]
 
@@ -156,49 +157,15 @@ def simulate(
     return result
 
 
-def _stored_inputs(protocol, x, v, t, filtered: bool):
-    """``(u_terms, u_nominal, u, V)`` at the stored samples, in chunks of samples.
-
-    Every term is evaluated per sample (leading axes broadcast), so a chunk's values are
-    those of one call over all samples.
-    """
-    T, n, d = x.shape
-    # The terms broadcast over all pairs: blocks of samples bound the (samples, n, n, d)
-    # pair arrays (scenario.budget.PAIR_BLOCK_BYTES); one block is one call, as before.
-    chunk = pair_block(n, d)
-    if T <= chunk:
-        u_terms = protocol.control_terms(x, v, t)
-        u_nominal = sum(u_terms.values())
-        u = protocol.control(x, v, t) if filtered else u_nominal
-        return u_terms, u_nominal, u, protocol.lyapunov(x, v)
-    u_terms, u_nominal, lyap = {}, np.empty_like(x), np.empty(T)
-    u = np.empty_like(x) if filtered else u_nominal
-    for lo in range(0, T, chunk):
-        sl = slice(lo, lo + chunk)
-        terms = protocol.control_terms(x[sl], v[sl], t[sl])
-        for name, arr in terms.items():
-            u_terms.setdefault(name, np.empty_like(x))[sl] = arr
-        u_nominal[sl] = sum(terms.values())
-        if filtered:
-            u[sl] = protocol.control(x[sl], v[sl], t[sl])
-        lyap[sl] = protocol.lyapunov(x[sl], v[sl])
-    return u_terms, u_nominal, u, lyap
-
-
-def _first_overflow(u_terms, u_nominal, u, lyap, v):
+def _first_overflow(series: Series, v):
     """The first stored sample where a derived quantity is not finite, as ``(k, words,
     agents)``, or None. ``words`` names the quantity and the agents, for
     :attr:`Outcome.QUANTITY_OVERFLOW <formsim.integrate.outcomes.Outcome>`."""
-    named = [(f"the {name} term of the input", arr) for name, arr in u_terms.items()]
-    named += [("the input u", u_nominal), ("the applied input u", u)]
-    if np.isfinite(lyap).all() and all(np.isfinite(arr).all() for _, arr in named):
-        return None  # the usual case, at a tenth of the cost of the per-sample test
-    bad = ~np.isfinite(lyap)
-    for _, arr in named:
-        bad |= ~np.isfinite(arr).all(axis=(1, 2))
-    if not bad.any():
+    if series.finite.all():
         return None
-    k = int(np.argmax(bad))
+    k = int(np.argmin(series.finite))
+    named = [(f"the {name} term of the input", arr) for name, arr in series.u_terms.items()]
+    named += [("the input u", series.u_nominal), ("the applied input u", series.u)]
     for words, arr in named:
         agents = [int(i) for i in np.flatnonzero(~np.isfinite(arr[k]).all(axis=1))]
         if agents:
@@ -209,6 +176,31 @@ def _first_overflow(u_terms, u_nominal, u, lyap, v):
     if fast:
         return k, f"V of eq. (17) (the kinetic energy of agent(s) {fast})", tuple(fast)
     return k, "V of eq. (17) (its potential energy)", ()
+
+
+def _series(scenario, protocol, t, x, v, filtered: bool, engine: str) -> Series:
+    """The run's :class:`Series`: compiled where the run was and the law is, else numpy."""
+    if engine == "numba" and not filtered:
+        from .backends import series as _compiled_series
+
+        if _compiled_series.supported(scenario):
+            return _compiled_series.series_compiled(scenario, t, x, v)
+    return series_numpy(scenario, protocol, t, x, v, filtered)
+
+
+def _metrics(scenario, t, series: Series, status, event, message: str, scan_capped: int):
+    """``(metrics, message)``: the metrics of the series, and the message with the notes
+    of a capped event scan and of the metrics that overflowed."""
+    if scan_capped:
+        message += (
+            f" (the event scan ran out of its budget in {scan_capped} steps: a contact "
+            "between their probes may have been missed)"
+        )
+    overflowed: list[str] = []
+    metrics = metrics_from_series(scenario, t, series, status, event, overflowed=overflowed)
+    if overflowed:
+        message += f" ({', '.join(overflowed)} overflowed: reported as null)"
+    return metrics, message
 
 
 def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str) -> Result:
@@ -260,9 +252,8 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
     filtered = cbf or isinstance(protocol, Saturated)
     if cbf:  # count the samples' infeasible filter calls only
         protocol.infeasible = 0
-    with np.errstate(all="ignore"):
-        u_terms, u_nominal, u, lyap = _stored_inputs(protocol, x, v, t, filtered)
-    overflow = _first_overflow(u_terms, u_nominal, u, lyap, v)
+    series = _series(scenario, protocol, t, x, v, filtered, engine)
+    overflow = _first_overflow(series, v)
     if overflow is not None:
         k, words, agents = overflow
         if k == 0:
@@ -272,9 +263,8 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
                 f"state, t={float(t[0]):g} s; lower the gains or the initial speeds",
             )
         t_bad = float(t[k])
-        x, v, t, lyap = x[:k], v[:k], t[:k], lyap[:k]
-        u, u_nominal = u[:k], u_nominal[:k]
-        u_terms = {name: arr[:k] for name, arr in u_terms.items()}
+        x, v, t = x[:k], v[:k], t[:k]
+        series = series.head(k)
         t_last = float(t[-1])
         event = EventInfo("nonfinite", t_last, agents, None, x[-1].copy(), v[-1].copy())
         status = "diverged"
@@ -283,15 +273,7 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         if cbf:  # count the kept samples only
             protocol.infeasible = 0
             protocol.control(x, v, t)
-    if sol.scan_capped:
-        message += (
-            f" (the event scan ran out of its budget in {sol.scan_capped} steps: a contact "
-            "between their probes may have been missed)"
-        )
-    overflowed: list[str] = []
-    metrics = compute_metrics(scenario, t, x, v, u, lyap, status, event, overflowed=overflowed)
-    if overflowed:
-        message += f" ({', '.join(overflowed)} overflowed: reported as null)"
+    metrics, message = _metrics(scenario, t, series, status, event, message, sol.scan_capped)
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
@@ -305,7 +287,19 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         "wall_time": wall,
     }
     return Result(
-        scenario, t, x, v, u, u_terms, lyap, status, message, metrics, event, stats, u_nominal
+        scenario,
+        t,
+        x,
+        v,
+        series.u,
+        series.u_terms,
+        series.lyapunov,
+        status,
+        message,
+        metrics,
+        event,
+        stats,
+        series.u_nominal,
     )
 
 
@@ -380,22 +374,42 @@ def simulate_batch(
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
     else:
-        results = _batch_compiled(scenario, runs, x0, v0, block)
+        results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")
     return _collect(results, store, every)
 
 
-def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
+class _Summary(NamedTuple):
+    """What :func:`_collect` keeps of a run whose full :class:`Result` was never built."""
+
+    event: None
+    x_final: np.ndarray
+    v_final: np.ndarray
+    status: str
+    message: str
+    metrics: dict
+
+
+def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int, final: bool):
     """The batch on numba threads (``prange`` over runs), packaged run by run.
 
     Each run keeps its own step-size control, so a run's result does not depend on
     the batch it is in; full trajectories are needed for the metrics, so the batch
-    goes in blocks of ``block`` runs to bound memory. Yields one Result at a time.
+    goes in blocks of ``block`` runs to bound memory. Yields one Result at a time, or,
+    with ``final``, a :class:`_Summary` for each run that reached ``t_final`` with every
+    sample finite: its series come from :func:`formsim.backends.series.batch_series`
+    (``prange`` over the block's runs), the same values as :func:`simulate`'s, and its
+    metrics from the same :func:`_metrics`. Other runs (events, failures, overflows)
+    are packaged as by :func:`simulate`.
     """
-    from .backends.dense import solve_batch_compiled
+    from .backends import series as _compiled_series
+    from .backends.dense import I_BAD, I_SCAN, OK, params_from_scenario, solve_batch_compiled
 
     tc = scenario.time
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = np.concatenate([x0.reshape(len(runs), -1), v0.reshape(len(runs), -1)], axis=1)
+    final = final and _compiled_series.supported(scenario)
+    params = params_from_scenario(scenario) if final else None
+    m = scenario.n * scenario.dim
     for lo in range(0, len(runs), block):
         start = _time.perf_counter()
         bs = solve_batch_compiled(
@@ -410,7 +424,30 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
             keep_every=1,
         )
         wall = (_time.perf_counter() - start) / bs.y_final.shape[0]
+        if final:
+            scal, clear, inside = _compiled_series.batch_series(
+                scenario, t_eval, bs.trajectories, bs.n_out, params
+            )
         for k in range(bs.y_final.shape[0]):
+            n_out = int(bs.n_out[k])
+            if final and bs.status[k] == OK and bs.info_i[k, I_BAD] < 0 and n_out > 0:
+                series = _compiled_series.batch_run_series(scal, clear, inside, k, n_out)
+                if series.finite.all():
+                    t = t_eval[:n_out]
+                    metrics, message = _metrics(
+                        runs[lo + k],
+                        t,
+                        series,
+                        "ok",
+                        None,
+                        "reached t_final",
+                        int(bs.info_i[k, I_SCAN]),
+                    )
+                    y = bs.trajectories[k, n_out - 1]
+                    xf = y[:m].reshape(scenario.n, scenario.dim).copy()
+                    vf = y[m:].reshape(scenario.n, scenario.dim).copy()
+                    yield _Summary(None, xf, vf, "ok", message, metrics)
+                    continue
             loop = ClosedLoop(runs[lo + k])
             nonfinite = bs.last_nonfinite(k)
             if nonfinite is not None:
@@ -419,15 +456,20 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
 
 
 def _collect(results, store: str, every: int) -> BatchResult:
-    """Reduce an iterable of Results to final states and metrics, one run at a time.
+    """Reduce an iterable of Results (or :class:`_Summary`) to final states and metrics,
+    one run at a time.
 
     Only the summaries (and, with ``store="trajectory"``, the subsampled Results) are
     kept, so memory grows with the number of runs, not with their trajectories.
     """
     xs, vs, statuses, messages, metric_list, kept = [], [], [], [], [], []
     for r in results:
-        xs.append(r.event.x if r.event is not None else r.x[-1].copy())
-        vs.append(r.event.v if r.event is not None else r.v[-1].copy())
+        if isinstance(r, _Summary):
+            xs.append(r.x_final)
+            vs.append(r.v_final)
+        else:
+            xs.append(r.event.x if r.event is not None else r.x[-1].copy())
+            vs.append(r.event.v if r.event is not None else r.v[-1].copy())
         statuses.append(r.status)
         messages.append(r.message)
         metric_list.append(r.metrics)

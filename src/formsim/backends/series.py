@@ -1,0 +1,441 @@
+"""Compiled (numba) per-sample series of a run: the twin of :func:`formsim.metrics.series_numpy`.
+
+At every stored sample the terms come from :mod:`formsim.backends.dense`'s right-hand side
+(:func:`~formsim.backends.dense._rhs_ws`) on a per-thread workspace, whose slots hold the
+paper's terms (``F``: the formation sum of eq. 10 without its sign, ``Fv``: the velocity
+sum of eq. 11, ``Fo``: the obstacle sum of eq. 15, ``Vr``: ``v_ref(t)``) and whose output
+holds ``u``. :func:`_read_terms` is the one place that maps slots to terms, so another
+law of the right-hand side needs one edit there. Then ``V`` of eq. (17), ``dV/dt`` and the
+per-sample errors, distances and clearances of :class:`formsim.metrics.Series` follow in
+the same pass, allocation-free per sample; ``prange`` runs over samples (one run) or over
+runs (:func:`batch_series`).
+
+Supported: the paper protocol, with or without its reference term, without filters (what
+the dense engine integrates); anything else takes the numpy series. Sums run in index
+order, so values agree with the numpy reference to rounding (``tests/test_series.py``
+pins them to 1e-10), and a run's values do not depend on threads or on the batch it is in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from .dense import _HOT, _JIT, params_from_scenario
+from .dense import _rhs_ws as _rhs
+
+__all__ = ["supported", "term_names", "series_compiled", "batch_series"]
+
+# Workspace slots of dense._rhs_ws (see dense._workspace): X, F, Fv, Fo, Vr, S.
+_X, _F, _FV, _FO, _VR = 0, 1, 2, 3, 4
+
+
+def supported(scenario) -> bool:
+    """Whether :func:`series_compiled` covers the scenario's law (the paper protocol,
+    with or without its reference term, no saturation or CBF filter, a built-in kernel)."""
+    from . import compiled_supported
+
+    why = compiled_supported(scenario)
+    return why is None or why.startswith("method")
+
+
+def term_names(scenario) -> tuple[str, ...]:
+    """The names of the terms :func:`_read_terms` fills, in order (as ``Protocol.terms``)."""
+    base = ("formation", "velocity", "obstacle")
+    return base + (("reference",) if scenario.reference is not None else ())
+
+
+@njit(**_JIT)
+def _new_workspace(n, d):
+    """As :func:`formsim.backends.dense._workspace`, inside compiled code (one per thread)."""
+    return (
+        np.empty((d, n)),
+        np.empty((d, n)),
+        np.empty((n, d)),
+        np.empty((n, d)),
+        np.empty((1, d)),
+        np.empty((1, n)),
+    )
+
+
+@njit(inline="always", **_JIT)
+def _read_terms(p, y, ws, out, terms, k):
+    """Each term of the paper protocol at one sample into ``terms[j, k]`` (``(n, d)``).
+
+    ``j``: 0 formation ``-F`` (eq. 10), 1 velocity ``-Fv`` (eq. 11), 2 obstacle ``-Fo``
+    (eq. 15), 3 the reference term ``-k_r (v_i - v_ref)`` on its agents (a departure), as
+    :func:`formsim.backends.dense._local_block` adds them. ``out`` (``f(t, y)``) is not
+    needed for these terms; it is the slot a post-pass law (saturation, CBF) writes.
+    :func:`_is_gradient` says which of them are ``-∇_x V``.
+    """
+    n, d = p.n, p.d
+    nd = n * d
+    F, Fv, Fo, Vr = ws[_F], ws[_FV], ws[_FO], ws[_VR]
+    ref = terms.shape[0] > 3
+    mgain = -p.ref_gain
+    for i in range(n):
+        for c in range(d):
+            terms[0, k, i, c] = -F[c, i]
+            terms[1, k, i, c] = -Fv[i, c]
+            terms[2, k, i, c] = -Fo[i, c]
+            if ref:
+                if p.ref_mask[i]:
+                    terms[3, k, i, c] = mgain * (y[nd + i * d + c] - Vr[0, c])
+                else:
+                    terms[3, k, i, c] = 0.0
+
+
+@njit(inline="always", **_JIT)
+def _is_gradient(p, j):
+    """Whether term ``j`` of :func:`_read_terms` is ``-∇_x V`` of eq. (17) (formation and
+    obstacle): ``dV/dt`` sums the others (:class:`formsim.metrics.Series`)."""
+    return j == 0 or j == 2
+
+
+@njit(inline="always", **_JIT)
+def _theta(kernel, s, h):
+    """``φ(s, h)`` of eq. (9) by kernel code (:data:`formsim.model.potentials.KERNEL_CODES`).
+
+    Code 0: ``ln(s/h²) + h²/s - 1``; code 1: ``ln(r/h) + h/r - 1``, ``r = sqrt(s)``
+    (twins of :class:`~formsim.model.potentials.LogInverseSquare` / ``LogInverse``).
+    """
+    if kernel == 0:
+        h2 = h * h
+        return math.log(s / h2) + h2 / s - 1.0
+    r = math.sqrt(s)
+    return math.log(r / h) + h / r - 1.0
+
+
+@njit(inline="always", **_JIT)
+def _rational(kernel, s, r, h):
+    """The part of ``φ(s, h)`` besides its logarithm: ``h²/s - 1`` (kernel 0) or
+    ``h/r - 1`` with ``r = sqrt(s)`` (kernel 1); see :func:`_theta`."""
+    if kernel == 0:
+        return (h * h) / s - 1.0
+    return h / r - 1.0
+
+
+@njit(inline="always", **_JIT)
+def _obstacle_u(gamma, r2, big_r2, q):
+    """``U(δ)`` of eq. (13) at ``q = δ²``: 0 beyond ``R``, inf at or inside ``r``."""
+    if q > big_r2:
+        return 0.0
+    if q > r2:
+        w = (big_r2 - r2) / (q - r2) - 1.0
+        return gamma * (w * w)
+    return np.inf
+
+
+@njit(**_HOT)
+def _sample(t, y, p, ws, out, mean, terms, kt, unom, ku, scal, clear, inside, kr):
+    """One sample: the right-hand side, its terms into ``terms[:, kt]``, ``u`` into
+    ``unom[ku]``, and into ``scal[kr]``: V, dV/dt, formation error, velocity
+    disagreement, min pair distance, Σ||u_i||², max ||u_i||, finite (0/1); per obstacle
+    the clearance into ``clear[kr]``; the detection-zone flag into ``inside[kr]``.
+    ``ws``, ``out`` and ``mean`` (``(d,)``) are scratch."""
+    n, d = p.n, p.d
+    nd = n * d
+    _rhs(t, y, p, ws, out)
+    _read_terms(p, y, ws, out, terms, kt)
+    nterm = terms.shape[0]
+    X = ws[_X]  # positions, X[c, i]
+    finite = True
+    un2, umax, rate = 0.0, 0.0, 0.0
+    for i in range(n):
+        ss = 0.0
+        big = 0.0
+        for c in range(d):
+            u = out[nd + i * d + c]
+            unom[ku, i, c] = u
+            finite = finite and math.isfinite(u)
+            ss += u * u
+            big = max(big, abs(u))
+            part = 0.0
+            for j in range(nterm):
+                finite = finite and math.isfinite(terms[j, kt, i, c])
+                if not _is_gradient(p, j):
+                    part = part + terms[j, kt, i, c]
+            rate += y[nd + i * d + c] * part
+        un2 += ss
+        norm = math.sqrt(ss)
+        if math.isinf(norm) and math.isfinite(big):  # the squares overflowed, not the norm
+            acc = 0.0
+            for c in range(d):
+                q = out[nd + i * d + c] / big
+                acc += q * q
+            norm = big * math.sqrt(acc)
+        umax = max(umax, norm)
+    # velocity disagreement: max_i ||v_i - mean v|| (the mean summed in agent order)
+    ev = 0.0
+    for c in range(d):
+        mean[c] = 0.0
+    for i in range(n):
+        for c in range(d):
+            mean[c] += y[nd + i * d + c]
+    for c in range(d):
+        mean[c] = mean[c] / n
+    kinetic = 0.0
+    for i in range(n):
+        e2 = 0.0
+        for c in range(d):
+            e = y[nd + i * d + c] - mean[c]
+            e2 += e * e
+            kinetic += y[nd + i * d + c] * y[nd + i * d + c]
+        ev = max(ev, math.sqrt(e2))
+    # pairs: formation error (diagonal |0 - h_ii| included, as the numpy twin), min
+    # distance, and the formation potential 1/2 Σ_i Σ_j≠i a w_ij φ(s_ij, h_ij).
+    # φ = c ln(s/h²) + ρ (c = 1, ρ = h²/s - 1 for kernel 0; c = 1/2, ρ = h/r - 1 for
+    # kernel 1). With every w_ij = 1 the logarithms are taken of running products of the
+    # ratios s/h² (one per ~10 pairs, not one per pair: the logarithm is most of the cost),
+    # kept within [1e-250, 1e250] so that no product under- or overflows; the sum is the
+    # same to a few ulp per product. min_j sqrt(s) is sqrt(min_j s), bit for bit.
+    h, w, a, kern = p.h, p.weights, p.a, p.kernel
+    ef, dmin2, rho, logs, prod, pot = 0.0, np.inf, 0.0, 0.0, 1.0, 0.0
+    for i in range(n):
+        ef = max(ef, abs(h[i, i]))
+        for j in range(i + 1, n):
+            s = 0.0
+            for c in range(d):
+                dx = X[c, i] - X[c, j]
+                s += dx * dx
+            r = math.sqrt(s)
+            hij, hji = h[i, j], h[j, i]
+            ef = max(ef, abs(r - hij), abs(r - hji))
+            dmin2 = min(dmin2, s)
+            if p.uniform:
+                # (i, j) and (j, i): one ratio squared where h is symmetric
+                same = hij == hji
+                for hh in (hij, hji):
+                    ratio = s / (hh * hh)
+                    if same:
+                        ratio *= ratio
+                    if 1e-100 < ratio < 1e100:
+                        prod *= ratio
+                        if not (1e-150 < prod < 1e150):
+                            logs += math.log(prod)
+                            prod = 1.0
+                    else:  # 0, inf, NaN or far from 1: its own logarithm
+                        logs += math.log(ratio)
+                    rt = _rational(kern, s, r, hh)
+                    rho += rt + rt if same else rt
+                    if same:
+                        break
+            else:
+                if w[i, j] != 0.0:
+                    pot += (a * w[i, j]) * _theta(kern, s, hij)
+                if w[j, i] != 0.0:
+                    pot += (a * w[j, i]) * _theta(kern, s, hji)
+    if p.uniform:
+        logs += math.log(prod)
+        pot = a * ((0.5 * logs if kern == 1 else logs) + rho)
+    dmin = math.sqrt(dmin2)
+    # obstacles: clearance min_i δ_ik - r_k, the detection zone, the potential of eq. (13);
+    # min_i (sqrt(q_i) - r) is sqrt(min_i q_i) - r bit for bit (each step is monotone), and
+    # so is the zone test of the nearest agent
+    C, rad, big_r = p.centers, p.radius, p.detection_radius
+    opot = 0.0
+    zone = False
+    for o in range(C.shape[0]):
+        qmin = np.inf
+        r2 = rad[o] * rad[o]
+        big_r2 = big_r[o] * big_r[o]
+        for i in range(n):
+            q = 0.0
+            for c in range(d):
+                dx = X[c, i] - C[o, c]
+                q += dx * dx
+            qmin = min(qmin, q)
+            if not (q > big_r2):
+                opot += _obstacle_u(p.gamma, r2, big_r2, q)
+        cl = math.sqrt(qmin) - rad[o]
+        zone = zone or (cl + rad[o] <= big_r[o])
+        clear[kr, o] = cl
+    lyap = 0.5 * kinetic + 0.5 * pot + opot
+    finite = finite and math.isfinite(lyap)
+    scal[kr, 0] = lyap
+    scal[kr, 1] = rate
+    scal[kr, 2] = ef
+    scal[kr, 3] = ev
+    scal[kr, 4] = dmin
+    scal[kr, 5] = un2
+    scal[kr, 6] = umax
+    scal[kr, 7] = 1.0 if finite else 0.0
+    inside[kr] = zone
+
+
+_NSCAL = 8
+
+
+@njit(**_HOT)
+def _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, keep):
+    """Samples ``lo <= k < hi`` of one run; the terms and ``u`` go to row ``k`` if ``keep``,
+    else to row 0 of ``terms`` and ``unom`` (scratch)."""
+    for k in range(lo, hi):
+        kt = k if keep else 0
+        _sample(t[k], Y[k], p, ws, out, mean, terms, kt, unom, kt, scal, clear, inside, k)
+
+
+@njit(**_JIT)
+def _series_serial(t, Y, p, terms, unom, scal, clear, inside):
+    """Every sample of one run, in one thread."""
+    ws = _new_workspace(p.n, p.d)
+    out = np.empty(Y.shape[1])
+    mean = np.empty(p.d)
+    _samples(0, t.size, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
+
+
+@njit(parallel=True, **_JIT)
+def _series_par(t, Y, p, terms, unom, scal, clear, inside, nchunks):
+    """Every sample of one run, ``prange`` over chunks of samples (a workspace each)."""
+    T = t.size
+    cs = (T + nchunks - 1) // nchunks
+    for c in prange(nchunks):
+        lo = min(T, c * cs)
+        hi = min(T, lo + cs)
+        ws = _new_workspace(p.n, p.d)
+        out = np.empty(Y.shape[1])
+        mean = np.empty(p.d)
+        _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
+
+
+@njit(parallel=True, **_JIT)
+def _series_batch(t, Y, n_out, p, nterm, scal, clear, inside):
+    """Runs ``b`` of trajectories ``Y[b]`` (``n_out[b]`` samples), ``prange`` over runs;
+    the terms and ``u`` go to per-run scratch (not kept)."""
+    for b in prange(Y.shape[0]):
+        ws = _new_workspace(p.n, p.d)
+        out = np.empty(Y.shape[2])
+        terms = np.empty((nterm, 1, p.n, p.d))
+        unom = np.empty((1, p.n, p.d))
+        mean = np.empty(p.d)
+        _samples(
+            0, n_out[b], t, Y[b], p, ws, out, mean, terms, unom, scal[b], clear[b], inside[b], False
+        )
+
+
+#: Samples × agents² from which one run's series is shared among threads: below it the
+#: threads' start-up costs more than they save (paper-b, 3,001 samples × 16: serial).
+PARALLEL_MIN_WORK = 1_000_000
+
+
+def _threads(work: int) -> int:
+    nth = numba.get_num_threads()
+    return max(1, min(work, 2 * nth))
+
+
+def series_compiled(scenario, t, x, v, params=None):
+    """The :class:`formsim.metrics.Series` of stored samples, compiled.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        One that :func:`supported` accepts.
+    t : ndarray, shape (T,)
+    x, v : ndarray, shape (T, n, d)
+    params : CompiledParams, optional
+        :func:`formsim.backends.dense.params_from_scenario` of ``scenario``, if at hand.
+
+    Returns
+    -------
+    Series
+        The same fields as :func:`formsim.metrics.series_numpy`, to rounding.
+    """
+    from ..metrics import Series
+
+    p = params if params is not None else params_from_scenario(scenario)
+    T, n, d = x.shape
+    Y = np.empty((T, 2 * n * d))
+    Y[:, : n * d] = x.reshape(T, n * d)
+    Y[:, n * d :] = v.reshape(T, n * d)
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    names = term_names(scenario)
+    terms = np.empty((len(names), T, n, d))
+    unom = np.empty((T, n, d))
+    scal = np.empty((T, _NSCAL))
+    clear = np.empty((T, p.centers.shape[0]))
+    inside = np.empty(T, dtype=np.bool_)
+    if T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
+        _series_par(t, Y, p, terms, unom, scal, clear, inside, _threads(T))
+    else:
+        _series_serial(t, Y, p, terms, unom, scal, clear, inside)
+    return Series(
+        dict(zip(names, terms, strict=True)),
+        unom,
+        unom,
+        scal[:, 0].copy(),
+        scal[:, 1].copy(),
+        formation_error=scal[:, 2].copy(),
+        velocity_disagreement=scal[:, 3].copy(),
+        min_pair_distance=scal[:, 4].copy(),
+        clearance=clear,
+        control_norm2=scal[:, 5].copy(),
+        max_control=scal[:, 6].copy(),
+        inside_zone=inside,
+        finite=scal[:, 7] != 0.0,
+    )
+
+
+def batch_series(scenario, t, Y, n_out, params=None):
+    """Per-run series of a block of runs without their inputs (``prange`` over runs).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    t : ndarray, shape (T,)
+        The output grid.
+    Y : ndarray, shape (B, T, 2 n d)
+        The runs' stored samples (``BatchSolution.trajectories``, ``keep_every=1``).
+    n_out : ndarray of int, shape (B,)
+        Valid samples per run.
+
+    Returns
+    -------
+    scal : ndarray, shape (B, T, 8)
+        Per sample: V, dV/dt, formation error, velocity disagreement, min pair distance,
+        Σ||u_i||², max ||u_i||, finite (1.0/0.0); rows past ``n_out[b]`` are unset.
+    clear : ndarray, shape (B, T, m)
+    inside : ndarray of bool, shape (B, T)
+    """
+    p = params if params is not None else params_from_scenario(scenario)
+    B, T = Y.shape[0], Y.shape[1]
+    scal = np.empty((B, T, _NSCAL))
+    clear = np.empty((B, T, p.centers.shape[0]))
+    inside = np.empty((B, T), dtype=np.bool_)
+    nterm = len(term_names(scenario))
+    n_out = np.ascontiguousarray(n_out, dtype=np.int64)
+    _series_batch(
+        np.ascontiguousarray(t, dtype=np.float64), Y, n_out, p, nterm, scal, clear, inside
+    )
+    return scal, clear, inside
+
+
+def batch_run_series(scal, clear, inside, b: int, k: int):
+    """Run ``b``'s first ``k`` samples of :func:`batch_series` as a
+    :class:`formsim.metrics.Series` without inputs (``u_terms`` empty, ``u`` None)."""
+    from ..metrics import Series
+
+    s = scal[b, :k]
+    return Series(
+        {},
+        None,
+        None,
+        s[:, 0],
+        s[:, 1],
+        formation_error=s[:, 2],
+        velocity_disagreement=s[:, 3],
+        min_pair_distance=s[:, 4],
+        clearance=clear[b, :k],
+        control_norm2=s[:, 5],
+        max_control=s[:, 6],
+        inside_zone=inside[b, :k],
+        finite=s[:, 7] != 0.0,
+    )
+
+
+# Every cached kernel above is keyed on all the compiled sources (backends._cache).
+from ._cache import stamp  # noqa: E402
+
+stamp(globals())
