@@ -37,8 +37,23 @@ def pair_forces_2d(X, Y, h2, a, FX, FY, nchunks):  # pragma: no cover - compiled
                 FY[i] -= coef * dy
 
 
-def measure(n: int, repeats: int = 5, threads: int | None = None) -> float:
-    """Seconds per all-pairs evaluation for ``n`` agents (median of ``repeats``)."""
+def loops_for(call, seconds: float) -> int:
+    """How many back-to-back ``call()`` take about ``seconds`` (at least 1), from 10 calls."""
+    import time
+
+    t0 = time.perf_counter()
+    for _ in range(10):
+        call()
+    per_call = (time.perf_counter() - t0) / 10
+    return max(1, int(seconds / max(per_call, 1e-9)))
+
+
+def measure(n: int, repeats: int = 5, threads: int | None = None, seconds: float = 0.1) -> float:
+    """Seconds per all-pairs evaluation for ``n`` agents (median of ``repeats``).
+
+    Each repeat times about ``seconds`` of back-to-back calls, so that small ``n`` (where a
+    call costs microseconds of dispatch) do not take a fixed, large number of calls.
+    """
     import time
 
     import numba
@@ -48,8 +63,8 @@ def measure(n: int, repeats: int = 5, threads: int | None = None) -> float:
     FX, FY = np.empty(n), np.empty(n)
     nch = 2 * (threads or numba.get_num_threads())  # two chunks per thread balance better
     pair_forces_2d(X, Y, 16.0, 2.5, FX, FY, nch)
+    loops = loops_for(lambda: pair_forces_2d(X, Y, 16.0, 2.5, FX, FY, nch), seconds)
     times = []
-    loops = max(1, int(2e7 // (n * n)))
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(loops):

@@ -1,4 +1,9 @@
-"""``formsim bench``: speed against baselines, in one run, as ratios."""
+"""``formsim bench``: what users call, end to end, beside the kernel alone, as ratios.
+
+Prints each case's figures and a summary table of every target (target, measured,
+verdict, what limits it); ``--json`` writes every measured number
+(:mod:`formsim.benchmarks.suite`).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +17,11 @@ from .options import EXIT_EVENT, echo
 
 
 @click.command()
-@click.option("--quick", is_flag=True, help="Smaller sizes and fewer repeats (CI).")
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="Small counts and few repeats (CI); the figures that use them say so.",
+)
 @click.option(
     "--json",
     "json_path",
@@ -20,9 +29,14 @@ from .options import EXIT_EVENT, echo
     default=None,
     help="Also write every measured number to this file.",
 )
-@click.option("--cases", default="paper_b,pairs,batch,sparse", show_default=True)
+@click.option(
+    "--cases",
+    default="paper_b,pairs,batch,rivals,swarm,cold_start",
+    show_default=True,
+    help="Comma-separated cases to run.",
+)
 def bench(quick, json_path, cases):
-    """Measure speed against baselines in one run and report ratios."""
+    """Time simulate() end to end and the compiled kernels, against the targets."""
     import json
 
     from ..benchmarks.suite import CASES, run_all
