@@ -196,7 +196,8 @@ def _final(r) -> np.ndarray:
 
 
 def _ms(s: float) -> str:
-    return f"{s * 1e3:.3g} ms"
+    """A duration in seconds as text: ms below 1 s, else s."""
+    return f"{s * 1e3:.3g} ms" if s < 1.0 else f"{s:.3g} s"
 
 
 # --------------------------------------------------------------------------- paper_b
@@ -377,8 +378,9 @@ def case_pairs(quick: bool = False) -> dict:
     limits_kernel = (
         f"solve_compiled {_ms(t_kernel)}, of which {evals} right-hand sides alone would take "
         f"{_ms(rhs_40)} ({at_1024['pairs_per_second']:.3g} pair/s, "
-        f"{at_1024['fraction_of_ceiling']:.0%} of a bare pair kernel); the rest is the step "
-        f"loop's event checks and sampling"
+        f"{at_1024['fraction_of_ceiling']:.0%} of a bare pair kernel, whose threaded "
+        f"figure is unreliable on a loaded machine); the rest is the step loop's event "
+        f"checks and sampling"
     )
     return {
         "n": n_e2e,
@@ -703,10 +705,12 @@ def case_swarm(quick: bool = False) -> dict:
             quick=quick,
         )
     )
+    # A built-in that exists but whose run fails is a broken answer, not a slow one.
+    run_ok = not run_row["available"] or run_row["seconds_per_step"] is not None
     return {
         "run": run_row,
         "kernel": kernel,
-        "answers_match": bool(kernel["check"]["ok"]),
+        "answers_match": bool(kernel["check"]["ok"] and run_ok),
         "targets": targets,
     }
 
