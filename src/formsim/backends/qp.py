@@ -1,0 +1,427 @@
+"""Compiled (numba) exact QP solver.
+
+:func:`qp_solve` is the dual active-set method of Goldfarb & Idnani (1983), the algorithm
+quadprog implements, for ``min ½ xᵀHx + qᵀx`` subject to ``G x <= h`` with ``H``
+symmetric positive definite, for the compiled CBF safety filter.
+``tests/test_qp.py`` pins it to ``quadprog.solve_qp``.
+
+The method
+----------
+With ``H = L Lᵀ`` (Cholesky) and ``J = L⁻ᵀ``, the unconstrained minimum ``x = -H⁻¹q`` is
+the start. Each main iteration adds the most violated constraint (violation divided by
+the row's norm, as quadprog chooses). With ``d = Jᵀn`` for the new normal ``n = -G_p``
+(the constraint read as ``n·x >= -h_p``) and ``Jᵀ N = [R; 0]`` for the active normals
+``N``, the primal step is ``z = J₂ d₂`` (the part of ``H⁻¹n`` that keeps the active
+constraints) and the dual step ``r = R⁻¹ d₁``. The step length is the smaller of the
+full step ``t₂ = -s_p / ‖d₂‖²`` that satisfies constraint ``p`` and the partial step
+``t₁ = min u_k / r_k`` (``r_k > 0``) at which an active multiplier reaches zero, whose
+constraint is then dropped. ``J`` (stored transposed, so that its columns are rows) and
+``R`` are kept up to date with Givens reflections.
+A new normal with ``‖d₂‖² <= DEPENDENT_TOL ‖d‖²`` lies in the span of the active normals
+(duplicated or linearly dependent rows): only a dual step is possible, and if no
+multiplier can move (``t₁`` infinite) the constraints are inconsistent: ``QP_INFEASIBLE``.
+
+Departures from quadprog, for robustness on degenerate problems (quadprog reports
+"constraints are inconsistent" for about a quarter of the random problems of
+``tests/test_qp.py`` that have many rows active at their minimiser; this solver solves
+them all):
+
+- A constraint counts as violated when ``h_i - G_i x < -VIOLATION_TOL (|h_i| + Σ_j
+  |G_ij x_j|)``, a few rounding errors of the slack itself, where quadprog takes any
+  negative slack: a row duplicating an active one, or a redundant row through the
+  solution, is not picked up for its rounding error alone.
+- A violated row that depends on the active ones (``n_p = N r``) with no multiplier
+  able to move (``r <= 0``) fails by ``δ = -h_p + Σ_k r_k h_k`` on the whole active
+  manifold, whatever ``x``. quadprog calls the problem infeasible; here it is infeasible
+  only if ``δ > INCONSISTENT_TOL (|h_p| + Σ_k |r_k h_k| + ‖G_p‖ ‖x‖∞)``; otherwise the
+  violation is rounding, the row is set aside as implied until a constraint is dropped,
+  and its pending multiplier is folded into the active ones (``u_k += u_p r_k``). So a
+  problem infeasible by less than about 1e-9 of its terms is solved, violating a row
+  by that much.
+- The dependence test is relative (quadprog's is ``‖z‖² <= vsmall``, absolute, which is
+  the same for unit rows and ``H = I``), and the iterations are capped at
+  ``10 (m + nv) + 100`` (``QP_MAX_ITER``); quadprog has no cap.
+
+A zero row with ``h_i >= 0`` always holds and is never picked; one with ``h_i < 0`` makes
+the problem infeasible, as in quadprog.
+
+Workspace
+---------
+Every kernel here allocates nothing: the caller passes float and integer work arrays of
+the sizes that :func:`qp_work_size` and :func:`cbf_work_size` return, so the kernels may
+be called from code compiled without numba's reference counting (``backends/dense.py``'s
+``_HOT``). :func:`solve_dense_qp` and :func:`cbf_workspace` are the Python conveniences.
+
+References
+----------
+D. Goldfarb and A. Idnani, "A numerically stable dual method for solving strictly convex
+quadratic programs", Mathematical Programming 27, 1-33, 1983.
+B. A. Turlach and A. Weingessel, quadprog (``solve.QP.f``), the implementation followed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._cache import stamp
+
+__all__ = [
+    "QP_SOLVED",
+    "QP_INFEASIBLE",
+    "QP_NOT_PD",
+    "QP_MAX_ITER",
+    "QP_NONFINITE",
+    "QP_STATUS",
+    "VIOLATION_TOL",
+    "DEPENDENT_TOL",
+    "INCONSISTENT_TOL",
+    "qp_work_size",
+    "qp_solve",
+    "solve_dense_qp",
+]
+
+_JIT = {"cache": True, "error_model": "numpy"}  # no fastmath: results must not drift
+
+_EPS = 2.220446049250313e-16
+
+# Status codes of :func:`qp_solve`; QP_STATUS maps each to words.
+QP_SOLVED = 0  #: the minimiser is in ``x``
+QP_INFEASIBLE = 1  #: no ``x`` satisfies ``G x <= h`` (the dual step is unbounded)
+QP_NOT_PD = 2  #: the Cholesky factorisation of ``H`` failed: ``H`` is not positive definite
+QP_MAX_ITER = 3  #: the iteration cap was reached (numerical failure: cycling)
+QP_NONFINITE = 4  #: an input or the result is not finite
+QP_STATUS = (
+    "solved",
+    "infeasible: the constraints are inconsistent",
+    "H is not positive definite",
+    "iteration limit reached",
+    "an input or the result is not finite",
+)
+
+#: Relative size of a violation taken for rounding (see the module notes), 64 ulp.
+VIOLATION_TOL = 64 * _EPS
+#: A row dependent on the active ones whose inconsistency ``δ`` (see :func:`qp_solve`) is at
+#: most this relative to its terms is rounding, not an infeasible problem.
+INCONSISTENT_TOL = 1e-9
+#: A new normal with ``‖d₂‖² <= DEPENDENT_TOL ‖d‖²`` depends on the active ones (quadprog's
+#: ``vsmall``, about 10 ulp, made relative).
+DEPENDENT_TOL = 10 * _EPS
+
+
+@njit(**_JIT)
+def qp_work_size(nv, m):
+    """Sizes ``(n_float, n_int)`` of the work arrays :func:`qp_solve` needs for ``nv``
+    variables and ``m`` constraints: ``2 nv² + 4 nv + 1 + m`` floats, ``nv + m`` integers."""
+    return 2 * nv * nv + 4 * nv + 1 + m, nv + m
+
+
+@njit(**_JIT)
+def _reflect(a, b):
+    """Givens reflection ``[[c, s], [s, -c]]`` taking ``(a, b)`` to ``(ρ, 0)``."""
+    rho = math.copysign(math.hypot(a, b), a)
+    return a / rho, b / rho, rho
+
+
+@njit(**_JIT)
+def _drop(k, nact, Jt, R, u, active, flag):
+    """Remove the ``k``-th active constraint: shift the later columns of ``R`` left and
+    restore its triangle with reflections of rows ``(c, c+1)``, applied to the columns
+    ``(c, c+1)`` of ``J`` too (so that ``Jᵀ N = [R; 0]`` still holds). The multipliers,
+    the pending one at ``u[nact]`` included, shift down by one. Returns the new ``nact``."""
+    nv = Jt.shape[0]
+    flag[active[k]] = 0
+    for i in range(flag.size):
+        if flag[i] == 2:  # rows set aside as implied by the active set: look again
+            flag[i] = 0
+    for c in range(k, nact - 1):
+        for i in range(c + 2):
+            R[i, c] = R[i, c + 1]
+        active[c] = active[c + 1]
+    for c in range(k, nact):
+        u[c] = u[c + 1]
+    u[nact] = 0.0
+    for c in range(k, nact - 1):
+        b = R[c + 1, c]
+        if b == 0.0:
+            continue
+        gc, gs, rho = _reflect(R[c, c], b)
+        R[c, c] = rho
+        R[c + 1, c] = 0.0
+        for col in range(c + 1, nact - 1):
+            p, q = R[c, col], R[c + 1, col]
+            R[c, col] = gc * p + gs * q
+            R[c + 1, col] = gs * p - gc * q
+        for i in range(nv):
+            p, q = Jt[c, i], Jt[c + 1, i]
+            Jt[c, i] = gc * p + gs * q
+            Jt[c + 1, i] = gs * p - gc * q
+    return nact - 1
+
+
+@njit(**_JIT)
+def _add(p, nact, Jt, R, d, active, flag):
+    """Make constraint ``p`` (with ``d = Jᵀn``) active: ``d[:nact]`` becomes the new
+    column of ``R``, and reflections of the columns ``(j-1, j)`` of ``J``, ``j`` from the
+    last down, fold ``d[nact:]`` into ``d[nact]``, the new diagonal of ``R``."""
+    nv = Jt.shape[0]
+    for i in range(nact):
+        R[i, nact] = d[i]
+    for j in range(nv - 1, nact, -1):
+        if d[j] == 0.0:
+            continue
+        gc, gs, rho = _reflect(d[j - 1], d[j])
+        d[j - 1] = rho
+        d[j] = 0.0
+        for i in range(nv):
+            a, b = Jt[j - 1, i], Jt[j, i]
+            Jt[j - 1, i] = gc * a + gs * b
+            Jt[j, i] = gs * a - gc * b
+    R[nact, nact] = d[nact]
+    active[nact] = p
+    flag[p] = 1
+    return nact + 1
+
+
+@njit(**_JIT)
+def _fail(x, status):
+    for i in range(x.size):
+        x[i] = np.nan
+    return status
+
+
+@njit(**_JIT)
+def qp_solve(H, q, G, h, x, work, iwork):
+    """Solve ``min ½ xᵀHx + qᵀx`` subject to ``G x <= h`` exactly (Goldfarb-Idnani).
+
+    Parameters
+    ----------
+    H : (nv, nv) float64
+        Symmetric positive definite; only its lower triangle is read. Not modified.
+    q : (nv,) float64
+    G : (m, nv) float64
+        Constraint rows (any layout); ``m`` may be 0. Not modified.
+    h : (m,) float64
+    x : (nv,) float64
+        Output: the minimiser when the status is ``QP_SOLVED``; NaN otherwise.
+    work : (n_float,) float64
+        Scratch of at least ``qp_work_size(nv, m)[0]`` elements, C-contiguous.
+    iwork : (n_int,) int64
+        Scratch of at least ``qp_work_size(nv, m)[1]`` elements.
+
+    Returns
+    -------
+    int
+        ``QP_SOLVED``, ``QP_INFEASIBLE``, ``QP_NOT_PD``, ``QP_MAX_ITER`` or ``QP_NONFINITE``
+        (words in ``QP_STATUS``). A non-finite ``G`` or ``h`` is ``QP_NONFINITE``.
+
+    Notes
+    -----
+    The method and its tolerances are in the module notes. Cost: ``O(nv³)`` to start,
+    then per iteration ``O(m nv)`` for the slacks and ``O(nv²)`` for the steps.
+    """
+    nv = q.size
+    m = h.size
+    o = 0
+    Jt = work[o : o + nv * nv].reshape((nv, nv))  # Jᵀ: row j is column j of J
+    o += nv * nv
+    R = work[o : o + nv * nv].reshape((nv, nv))
+    o += nv * nv
+    d = work[o : o + nv]
+    o += nv
+    z = work[o : o + nv]
+    o += nv
+    r = work[o : o + nv]
+    o += nv
+    u = work[o : o + nv + 1]
+    o += nv + 1
+    nrm = work[o : o + m]
+    active = iwork[:nv]
+    flag = iwork[nv : nv + m]
+
+    for i in range(m):
+        s = 0.0
+        for j in range(nv):
+            s += G[i, j] * G[i, j]
+        if not (math.isfinite(s) and math.isfinite(h[i])):
+            return _fail(x, QP_NONFINITE)
+        nrm[i] = math.sqrt(s)
+        flag[i] = 0
+
+    # Cholesky H = L Lᵀ (L in Jt's storage), then L⁻¹ (in R's): Jt = Jᵀ = L⁻¹.
+    for j in range(nv):
+        s = H[j, j]
+        for k in range(j):
+            s -= Jt[j, k] * Jt[j, k]
+        if not s > 0.0:  # also catches NaN
+            return _fail(x, QP_NOT_PD)
+        ljj = math.sqrt(s)
+        Jt[j, j] = ljj
+        for i in range(j + 1, nv):
+            s = H[i, j]
+            for k in range(j):
+                s -= Jt[i, k] * Jt[j, k]
+            Jt[i, j] = s / ljj
+    for c in range(nv):
+        for i in range(c):
+            R[i, c] = 0.0
+        R[c, c] = 1.0 / Jt[c, c]
+        for i in range(c + 1, nv):
+            s = 0.0
+            for k in range(c, i):
+                s -= Jt[i, k] * R[k, c]
+            R[i, c] = s / Jt[i, i]
+    for i in range(nv):
+        for j in range(nv):
+            Jt[i, j] = R[i, j] if j <= i else 0.0
+    for i in range(nv):
+        for j in range(nv):
+            R[i, j] = 0.0
+
+    # Unconstrained minimum x = -J Jᵀ q.
+    for j in range(nv):
+        s = 0.0
+        for i in range(j + 1):
+            s += Jt[j, i] * q[i]
+        d[j] = s
+    for i in range(nv):
+        x[i] = 0.0
+    for j in range(nv):
+        for i in range(j + 1):
+            x[i] -= Jt[j, i] * d[j]
+    for i in range(nv + 1):
+        u[i] = 0.0
+
+    nact = 0
+    max_iter = 10 * (m + nv) + 100
+    it = 0
+    while True:
+        # Main iteration: pick the most violated constraint, by violation / ‖G_i‖.
+        p = -1
+        worst = 0.0
+        sp = 0.0
+        for i in range(m):
+            if flag[i]:
+                continue
+            gx = 0.0
+            for j in range(nv):
+                gx += G[i, j] * x[j]
+            s = h[i] - gx
+            if not s < 0.0:
+                continue
+            mag = abs(h[i])
+            for j in range(nv):
+                mag += abs(G[i, j] * x[j])
+            if not s < -VIOLATION_TOL * mag:
+                continue
+            if nrm[i] == 0.0:
+                return _fail(x, QP_INFEASIBLE)  # 0 <= h_i < 0
+            if s / nrm[i] < worst:
+                worst = s / nrm[i]
+                p = i
+                sp = s
+        if p < 0:
+            break
+        xinf = 0.0
+        for j in range(nv):
+            xinf = max(xinf, abs(x[j]))
+        while True:  # steps towards constraint p (it stays chosen while others drop)
+            it += 1
+            if it > max_iter:
+                return _fail(x, QP_MAX_ITER)
+            dd = 0.0
+            dd2 = 0.0
+            for j in range(nv):
+                s = 0.0
+                for i in range(nv):
+                    s -= Jt[j, i] * G[p, i]
+                d[j] = s
+                dd += s * s
+                if j >= nact:
+                    dd2 += s * s
+            for i in range(nv):
+                z[i] = 0.0
+            for j in range(nact, nv):
+                for i in range(nv):
+                    z[i] += Jt[j, i] * d[j]
+            t1 = np.inf
+            k1 = -1
+            for k in range(nact - 1, -1, -1):
+                s = d[k]
+                for j in range(k + 1, nact):
+                    s -= R[k, j] * r[j]
+                r[k] = s / R[k, k]
+            for k in range(nact):
+                if r[k] > 0.0 and u[k] / r[k] < t1:
+                    t1 = u[k] / r[k]
+                    k1 = k
+            if dd2 <= DEPENDENT_TOL * dd:
+                # n lies in the span of the active normals: a step in dual space only.
+                if k1 < 0:
+                    # No multiplier can move: n_p = N r with r <= 0, so on the active
+                    # constraints n_p·x = Σ r_k b_k, and row p fails by δ = -h_p + Σ r_k h_k
+                    # whatever x is. Infeasible if δ is more than rounding; else row p
+                    # holds while these constraints stay active.
+                    delta = -h[p]
+                    scale = abs(h[p]) + nrm[p] * xinf
+                    for k in range(nact):
+                        delta += r[k] * h[active[k]]
+                        scale += abs(r[k] * h[active[k]])
+                    if delta > INCONSISTENT_TOL * scale:
+                        return _fail(x, QP_INFEASIBLE)
+                    # Fold p's pending multiplier into the active ones (u_p n_p = Σ u_p r_k
+                    # n_k keeps the dual stationarity); a negative one would break it.
+                    for k in range(nact):
+                        u[k] += u[nact] * r[k]
+                        if u[k] < 0.0:
+                            return _fail(x, QP_INFEASIBLE)
+                    u[nact] = 0.0
+                    flag[p] = 2
+                    break
+                for k in range(nact):
+                    u[k] -= t1 * r[k]
+                u[nact] += t1
+                nact = _drop(k1, nact, Jt, R, u, active, flag)
+                continue
+            t2 = max(0.0, -sp / dd2)  # zᵀn = ‖d₂‖²; a rounding-satisfied p takes t = 0
+            full = not (k1 >= 0 and t1 < t2)
+            t = t2 if full else t1
+            for i in range(nv):
+                x[i] += t * z[i]
+            for k in range(nact):
+                u[k] -= t * r[k]
+            u[nact] += t
+            if full:
+                nact = _add(p, nact, Jt, R, d, active, flag)
+                break
+            nact = _drop(k1, nact, Jt, R, u, active, flag)
+            gx = 0.0
+            for j in range(nv):
+                gx += G[p, j] * x[j]
+            sp = h[p] - gx
+    for i in range(nv):
+        if not math.isfinite(x[i]):
+            return _fail(x, QP_NONFINITE)
+    return QP_SOLVED
+
+
+def solve_dense_qp(H, q, G, h) -> tuple[np.ndarray, int]:
+    """:func:`qp_solve` on numpy arrays, with its workspace: returns ``(x, status)``.
+
+    ``H`` ``(nv, nv)``, ``q`` ``(nv,)``, ``G`` ``(m, nv)``, ``h`` ``(m,)``, any float
+    arrays; ``x`` is NaN unless the status is ``QP_SOLVED``.
+    """
+    H = np.ascontiguousarray(H, dtype=float)
+    q = np.ascontiguousarray(q, dtype=float)
+    G = np.ascontiguousarray(G, dtype=float).reshape(-1, q.size)
+    h = np.ascontiguousarray(h, dtype=float).reshape(-1)
+    nf, ni = qp_work_size(q.size, h.size)
+    x = np.empty(q.size)
+    status = qp_solve(H, q, G, h, x, np.empty(nf), np.empty(ni, dtype=np.int64))
+    return x, int(status)
+
+
+# Every cached kernel above is keyed on all the compiled sources (backends._cache).
+stamp(globals())
