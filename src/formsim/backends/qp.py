@@ -1,9 +1,12 @@
-"""Compiled (numba) exact QP solver.
+"""Compiled (numba) exact QP solver and the CBF safety filter built on it.
 
 :func:`qp_solve` is the dual active-set method of Goldfarb & Idnani (1983), the algorithm
 quadprog implements, for ``min ½ xᵀHx + qᵀx`` subject to ``G x <= h`` with ``H``
-symmetric positive definite, for the compiled CBF safety filter.
-``tests/test_qp.py`` pins it to ``quadprog.solve_qp``.
+symmetric positive definite. :func:`cbf_filter` mirrors
+:meth:`formsim.protocols.filters.CBFFilter._filter` step for step (its rows, shortcut,
+live-row rule, closed form, QP, relaxed QP and :meth:`~CBFFilter.within_bounds`), with
+:func:`qp_solve` in place of qpsolvers + quadprog. ``tests/test_qp.py`` pins
+:func:`qp_solve` to ``quadprog.solve_qp`` and :func:`cbf_filter` to ``CBFFilter._filter``.
 
 The method
 ----------
@@ -19,12 +22,13 @@ constraint is then dropped. ``J`` (stored transposed, so that its columns are ro
 ``R`` are kept up to date with Givens reflections.
 A new normal with ``‖d₂‖² <= DEPENDENT_TOL ‖d‖²`` lies in the span of the active normals
 (duplicated or linearly dependent rows): only a dual step is possible, and if no
-multiplier can move (``t₁`` infinite) the constraints are inconsistent: ``QP_INFEASIBLE``.
+multiplier can move (``t₁`` infinite) the constraints are inconsistent, ``QP_INFEASIBLE``
+(but see the second departure below).
 
 Departures from quadprog, for robustness on degenerate problems (quadprog reports
-"constraints are inconsistent" for about a quarter of the random problems of
-``tests/test_qp.py`` that have many rows active at their minimiser; this solver solves
-them all):
+"constraints are inconsistent" for about 30% of the random feasible problems of
+``tests/test_qp.py`` with many rows active at their known minimiser; this solver solves
+all of them, 6000 drawn, to 3e-13):
 
 - A constraint counts as violated when ``h_i - G_i x < -VIOLATION_TOL (|h_i| + Σ_j
   |G_ij x_j|)``, a few rounding errors of the slack itself, where quadprog takes any
@@ -74,6 +78,7 @@ __all__ = [
     "QP_NOT_PD",
     "QP_MAX_ITER",
     "QP_NONFINITE",
+    "QP_SMALL_WORK",
     "QP_STATUS",
     "VIOLATION_TOL",
     "DEPENDENT_TOL",
@@ -81,6 +86,21 @@ __all__ = [
     "qp_work_size",
     "qp_solve",
     "solve_dense_qp",
+    "CBF_BOUND_NONE",
+    "CBF_BOUND_NORM",
+    "CBF_BOUND_COMPONENT",
+    "CBF_BOUND_CODES",
+    "CBF_OK",
+    "CBF_INFEASIBLE",
+    "CBF_UNSOLVED",
+    "CBF_SMALL_WORK",
+    "CBF_STATUS",
+    "SLACK_PENALTY",
+    "LIVE_TOL",
+    "cbf_bound_code",
+    "cbf_work_size",
+    "cbf_workspace",
+    "cbf_filter",
 ]
 
 _JIT = {"cache": True, "error_model": "numpy"}  # no fastmath: results must not drift
@@ -93,12 +113,14 @@ QP_INFEASIBLE = 1  #: no ``x`` satisfies ``G x <= h`` (the dual step is unbounde
 QP_NOT_PD = 2  #: the Cholesky factorisation of ``H`` failed: ``H`` is not positive definite
 QP_MAX_ITER = 3  #: the iteration cap was reached (numerical failure: cycling)
 QP_NONFINITE = 4  #: an input or the result is not finite
+QP_SMALL_WORK = 5  #: ``work`` or ``iwork`` is smaller than :func:`qp_work_size` says
 QP_STATUS = (
     "solved",
     "infeasible: the constraints are inconsistent",
     "H is not positive definite",
     "iteration limit reached",
     "an input or the result is not finite",
+    "the work arrays are smaller than qp_work_size",
 )
 
 #: Relative size of a violation taken for rounding (see the module notes), 64 ulp.
@@ -214,8 +236,9 @@ def qp_solve(H, q, G, h, x, work, iwork):
     Returns
     -------
     int
-        ``QP_SOLVED``, ``QP_INFEASIBLE``, ``QP_NOT_PD``, ``QP_MAX_ITER`` or ``QP_NONFINITE``
-        (words in ``QP_STATUS``). A non-finite ``G`` or ``h`` is ``QP_NONFINITE``.
+        ``QP_SOLVED``, ``QP_INFEASIBLE``, ``QP_NOT_PD``, ``QP_MAX_ITER``, ``QP_NONFINITE``
+        or ``QP_SMALL_WORK`` (words in ``QP_STATUS``). A non-finite ``G`` or ``h`` is
+        ``QP_NONFINITE``.
 
     Notes
     -----
@@ -224,6 +247,9 @@ def qp_solve(H, q, G, h, x, work, iwork):
     """
     nv = q.size
     m = h.size
+    need_f, need_i = qp_work_size(nv, m)
+    if work.size < need_f or iwork.size < need_i:
+        return _fail(x, QP_SMALL_WORK)
     o = 0
     Jt = work[o : o + nv * nv].reshape((nv, nv))  # Jᵀ: row j is column j of J
     o += nv * nv
@@ -421,6 +447,348 @@ def solve_dense_qp(H, q, G, h) -> tuple[np.ndarray, int]:
     x = np.empty(q.size)
     status = qp_solve(H, q, G, h, x, np.empty(nf), np.empty(ni, dtype=np.int64))
     return x, int(status)
+
+
+# -- the CBF safety filter ---------------------------------------------------------------
+
+# Input-bound codes of :func:`cbf_filter` (``CBFFilter.u_max`` and ``mode``).
+CBF_BOUND_NONE = 0  #: ``u_max`` is None
+CBF_BOUND_NORM = 1  #: ``‖u_i‖ <= u_max``: the inscribed 16-gon in 2-D, box ``u_max/√d`` else
+CBF_BOUND_COMPONENT = 2  #: ``|u_ik| <= u_max``
+CBF_BOUND_CODES = {"norm": CBF_BOUND_NORM, "component": CBF_BOUND_COMPONENT}
+
+# Status codes of :func:`cbf_filter`; CBF_STATUS maps each to words.
+CBF_OK = 0  #: every condition holds for the returned input
+CBF_INFEASIBLE = 1  #: some condition cannot hold: the least-violating input (CBFFilter.infeasible)
+CBF_UNSOLVED = 2  #: infeasible, and the relaxed QP failed too: the nominal input, bounded
+CBF_SMALL_WORK = 3  #: ``work`` or ``iwork`` is smaller than cbf_work_size; ``out`` untouched
+CBF_STATUS = (
+    "ok",
+    "infeasible: the least-violating input",
+    "unsolved: the relaxed QP failed, the nominal input within the bounds",
+    "the work arrays are smaller than cbf_work_size",
+)
+
+#: ``CBFFilter.SLACK_PENALTY``: the weight of the squared slacks of the relaxed QP.
+SLACK_PENALTY = 1e6
+#: A CBF row is live when its norm exceeds this times ``max(1, max |x|)`` (CBFFilter).
+LIVE_TOL = 1e-12
+
+
+def cbf_bound_code(u_max, mode) -> int:
+    """``CBF_BOUND_*`` for ``CBFFilter``'s ``u_max`` (None or float) and ``mode``."""
+    if u_max is None:
+        return CBF_BOUND_NONE
+    return CBF_BOUND_COMPONENT if mode == "component" else CBF_BOUND_NORM
+
+
+@njit(**_JIT)
+def _n_faces(d, bound):
+    if bound == CBF_BOUND_NONE:
+        return 0
+    return 16 if (d == 2 and bound == CBF_BOUND_NORM) else 2 * d
+
+
+@njit(**_JIT)
+def cbf_work_size(n, d, n_obs, pairs, bound):
+    """Sizes ``(n_float, n_int)`` of the work arrays :func:`cbf_filter` needs.
+
+    ``n`` agents in ``d`` dimensions, ``n_obs`` obstacles, ``pairs`` whether ``d_min > 0``,
+    ``bound`` a ``CBF_BOUND_*`` code. With ``nv = n d`` inputs, ``nr = n n_obs (+ n(n-1)/2)``
+    CBF rows and ``nb = 16 n`` (2-D norm bound) or ``2 d n`` bound rows, the relaxed QP,
+    the largest, has ``nv + nr`` variables and ``nr + nb`` rows: about
+    ``3 (nv + nr)² + (nr + nb)(nv + nr) + nr nv`` floats (n = 16, d = 2, 2 obstacles:
+    1.4 MB).
+    """
+    nv = n * d
+    nr = n * n_obs + (n * (n - 1) // 2 if pairs else 0)
+    f = _n_faces(d, bound)
+    nb = n * f
+    nv2 = nv + nr
+    mq = nr + nb
+    qf, qi = qp_work_size(nv2, mq)
+    own = nr * nv + 2 * nr + f * d + nv
+    block = nv2 * nv2 + nv2 + mq * nv2 + mq + nv2 + qf
+    return own + block, nr + qi
+
+
+def cbf_workspace(n, d, n_obs, d_min, u_max, mode) -> tuple[np.ndarray, np.ndarray]:
+    """Work arrays ``(work, iwork)`` for :func:`cbf_filter` with these sizes and options
+    (``CBFFilter``'s ``d_min``, ``u_max``, ``mode``)."""
+    nf, ni = cbf_work_size(n, d, n_obs, d_min > 0, cbf_bound_code(u_max, mode))
+    return np.zeros(nf), np.zeros(ni, dtype=np.int64)
+
+
+@njit(**_JIT)
+def cbf_filter(x, v, u_nom, centers, radius, margin, d_min, k0, k1, u_max, bound, out, work, iwork):
+    """The CBF safety filter for one state: the compiled twin of ``CBFFilter._filter``.
+
+    The exponential CBF conditions ``ḧ + k1 ḣ + k0 h >= 0`` (Nguyen & Sreenath 2016) of
+    the barriers ``h_ik = ‖x_i − O_k‖² − (r_k + margin)²`` and, if ``d_min > 0``,
+    ``h_ij = ‖x_i − x_j‖² − d_min²`` (``i < j``) are the rows ``G u <= h`` of
+    ``CBFFilter.constraints`` (agent-major obstacle rows, then pairs). ``out`` receives:
+
+    1. ``u_nom`` itself if every row and the bound polytope hold for it;
+    2. else, with each row scaled to a unit gradient and the rows of norm at most
+       ``LIVE_TOL max(1, max |x|)`` left out (a failing one makes the call infeasible),
+       the projection onto the one half-space if one row is left and there is no bound;
+    3. else the QP ``min ½‖u − u_nom‖²`` under the rows and the bound polytope
+       (:func:`qp_solve`);
+    4. if that QP is infeasible (or fails), the least-violating input: the unit rows
+       softened by slacks ``s`` penalised ``SLACK_PENALTY ‖s‖²``, the bounds hard; should
+       that QP fail too, ``u_nom``;
+
+    and in cases 3-4 each agent's input is finally scaled into its bound polytope
+    (``CBFFilter.within_bounds``).
+
+    Parameters
+    ----------
+    x, v : (n, d) float64
+        Positions (m) and velocities (m/s).
+    u_nom : (n, d) float64
+        The nominal input (m/s²).
+    centers : (n_obs, d) float64
+        Obstacle centres (m); ``n_obs`` may be 0.
+    radius : (n_obs,) float64
+        Obstacle radii (m).
+    margin, d_min, k0, k1 : float
+        ``CBFFilter``'s clearance (m), pair distance (m; 0: no pair rows) and ECBF gains.
+    u_max : float
+        The input bound (m/s²); ignored when ``bound`` is ``CBF_BOUND_NONE``.
+    bound : int
+        ``CBF_BOUND_NONE``, ``CBF_BOUND_NORM`` (the inscribed 16-gon in 2-D, the box
+        ``|u_ik| <= u_max/√d`` else) or ``CBF_BOUND_COMPONENT`` (``|u_ik| <= u_max``);
+        :func:`cbf_bound_code` maps ``CBFFilter``'s ``u_max, mode``.
+    out : (n, d) float64
+        Output: the filtered input (m/s²). May not alias ``u_nom``.
+    work, iwork : float64, int64 (1-D, C-contiguous)
+        Scratch of at least ``cbf_work_size(n, d, n_obs, d_min > 0, bound)`` elements.
+
+    Returns
+    -------
+    int
+        ``CBF_OK``, ``CBF_INFEASIBLE``, ``CBF_UNSOLVED`` or ``CBF_SMALL_WORK`` (words in
+        ``CBF_STATUS``). A caller counts ``CBFFilter.infeasible`` as ``status != CBF_OK`` and
+        ``CBFFilter.unsolved`` as ``status == CBF_UNSOLVED``.
+    """
+    n, dd = x.shape
+    n_obs = centers.shape[0]
+    nv = n * dd
+    pairs = d_min > 0
+    nr = n * n_obs + (n * (n - 1) // 2 if pairs else 0)
+    f = _n_faces(dd, bound)
+    nb = n * f
+    need_f, need_i = cbf_work_size(n, dd, n_obs, pairs, bound)
+    if work.size < need_f or iwork.size < need_i:
+        return CBF_SMALL_WORK
+    o = 0
+    gc = work[o : o + nr * nv].reshape((nr, nv))
+    o += nr * nv
+    hc = work[o : o + nr]
+    o += nr
+    nrm = work[o : o + nr]
+    o += nr
+    faces = work[o : o + f * dd].reshape((f, dd))
+    o += f * dd
+    sol = work[o : o + nv]
+    o += nv
+    rest = work[o:]
+    live = iwork[:nr]
+    iqp = iwork[nr:]
+
+    # The rows of CBFFilter.constraints.
+    for r in range(nr):
+        for c in range(nv):
+            gc[r, c] = 0.0
+    row = 0
+    for i in range(n):
+        vv = 0.0
+        for c in range(dd):
+            vv += v[i, c] * v[i, c]
+        for k in range(n_obs):
+            hb = 0.0
+            hdot = 0.0
+            for c in range(dd):
+                rel = x[i, c] - centers[k, c]
+                hb += rel * rel
+                hdot += rel * v[i, c]
+                gc[row, i * dd + c] = -2.0 * rel
+            rk = radius[k] + margin
+            hc[row] = 2.0 * vv + k1 * (2.0 * hdot) + k0 * (hb - rk * rk)
+            row += 1
+    if pairs:
+        for i in range(n):
+            for j in range(i + 1, n):
+                dxdx = 0.0
+                dxdv = 0.0
+                dvdv = 0.0
+                for c in range(dd):
+                    dx = x[i, c] - x[j, c]
+                    dv = v[i, c] - v[j, c]
+                    dxdx += dx * dx
+                    dxdv += dx * dv
+                    dvdv += dv * dv
+                    gc[row, i * dd + c] = -2.0 * dx
+                    gc[row, j * dd + c] = 2.0 * dx
+                hc[row] = 2.0 * dvdv + k1 * 2.0 * dxdv + k0 * (dxdx - d_min * d_min)
+                row += 1
+
+    # One agent's bound polytope (CBFFilter._faces).
+    limit = 0.0
+    polygon = dd == 2 and bound == CBF_BOUND_NORM
+    if polygon:
+        for a in range(16):
+            ang = 2.0 * np.pi * a / 16.0
+            faces[a, 0] = math.cos(ang)
+            faces[a, 1] = math.sin(ang)
+        limit = u_max * math.cos(np.pi / 16.0)  # inscribed: vertices on the circle
+    elif f > 0:
+        for a in range(f):
+            for c in range(dd):
+                faces[a, c] = 0.0
+        for c in range(dd):
+            faces[c, c] = 1.0
+            faces[dd + c, c] = -1.0
+        limit = u_max / math.sqrt(dd) if bound == CBF_BOUND_NORM else u_max
+
+    # The shortcut: u_nom itself when it satisfies every row.
+    holds = True
+    for r in range(nr):
+        s = 0.0
+        for c in range(nv):
+            s += gc[r, c] * u_nom.flat[c]
+        if not s <= hc[r]:
+            holds = False
+            break
+    if holds:
+        for i in range(n):
+            for a in range(f):
+                s = 0.0
+                for c in range(dd):
+                    s += faces[a, c] * u_nom[i, c]
+                if not s <= limit:
+                    holds = False
+        if holds:
+            for i in range(n):
+                for c in range(dd):
+                    out[i, c] = u_nom[i, c]
+            return CBF_OK
+
+    # Unit gradients, and the live rows (a row no input moves holds or fails whatever u is).
+    xmax = 1.0
+    for i in range(n):
+        for c in range(dd):
+            xmax = max(xmax, abs(x[i, c]))
+    stuck = False
+    nl = 0
+    for r in range(nr):
+        s = 0.0
+        for c in range(nv):
+            s += gc[r, c] * gc[r, c]
+        nrm[r] = math.sqrt(s)
+        if nrm[r] > LIVE_TOL * xmax:
+            live[nl] = r
+            nl += 1
+        elif hc[r] < 0.0:
+            stuck = True
+
+    if nl == 1 and nb == 0:  # one half-space: the projection is the closed-form answer
+        r = live[0]
+        s = 0.0
+        for c in range(nv):
+            s += gc[r, c] / nrm[r] * u_nom.flat[c]
+        excess = max(0.0, s - hc[r] / nrm[r])
+        for i in range(n):
+            for c in range(dd):
+                out[i, c] = u_nom[i, c] - excess * (gc[r, i * dd + c] / nrm[r])
+        return CBF_INFEASIBLE if stuck else CBF_OK
+
+    for c in range(nv):
+        sol[c] = u_nom.flat[c]
+    unsolved = False
+    mq = nl + nb
+    if mq:
+        status = _cbf_qp(gc, hc, nrm, live, nl, faces, limit, n, u_nom, 0, rest, iqp, sol)
+        if status != QP_SOLVED:
+            stuck = True
+            status = _cbf_qp(gc, hc, nrm, live, nl, faces, limit, n, u_nom, nl, rest, iqp, sol)
+            if status != QP_SOLVED:
+                unsolved = True  # the last resort: u_nom, within the bounds below
+                for c in range(nv):
+                    sol[c] = u_nom.flat[c]
+
+    # CBFFilter.within_bounds
+    for i in range(n):
+        scale = 1.0
+        if polygon:
+            reach = -np.inf
+            for a in range(16):
+                reach = max(reach, faces[a, 0] * sol[i * dd] + faces[a, 1] * sol[i * dd + 1])
+            scale = min(1.0, limit / max(reach, 2.2250738585072014e-308))
+            if math.isnan(sol[i * dd]) or math.isnan(sol[i * dd + 1]):
+                scale = np.nan  # as numpy's max and minimum: a NaN input stays NaN
+        for c in range(dd):
+            w = sol[i * dd + c]
+            if f > 0 and not polygon:  # np.clip, NaN kept
+                if w > limit:
+                    w = limit
+                elif w < -limit:
+                    w = -limit
+            out[i, c] = w * scale
+    if unsolved:
+        return CBF_UNSOLVED
+    return CBF_INFEASIBLE if stuck else CBF_OK
+
+
+@njit(**_JIT)
+def _cbf_qp(gc, hc, nrm, live, nl, faces, limit, n, u_nom, n_slack, work, iwork, sol):
+    """The filter's QP into ``sol`` ``(n d,)``; returns :func:`qp_solve`'s status.
+
+    ``n_slack = 0``: ``min ½‖u − u_nom‖²`` under the unit live rows and the bound rows.
+    ``n_slack = nl``: the relaxed QP over ``(u, s)``, ``min ½‖u − u_nom‖² + ½ SLACK_PENALTY
+    ‖s‖²`` under ``G u − s <= h`` and the bound rows (``CBFFilter._relaxed``).
+    """
+    f, dd = faces.shape
+    nv = n * dd
+    nq = nv + n_slack
+    mq = nl + n * f
+    o = 0
+    H = work[o : o + nq * nq].reshape((nq, nq))
+    o += nq * nq
+    qq = work[o : o + nq]
+    o += nq
+    G = work[o : o + mq * nq].reshape((mq, nq))
+    o += mq * nq
+    h = work[o : o + mq]
+    o += mq
+    xq = work[o : o + nq]
+    o += nq
+    for i in range(nq):
+        for j in range(nq):
+            H[i, j] = 0.0
+        H[i, i] = 1.0 if i < nv else SLACK_PENALTY
+        qq[i] = -u_nom.flat[i] if i < nv else 0.0
+    for a in range(mq):
+        for j in range(nq):
+            G[a, j] = 0.0
+    for a in range(nl):
+        r = live[a]
+        for c in range(nv):
+            G[a, c] = gc[r, c] / nrm[r]
+        h[a] = hc[r] / nrm[r]
+        if n_slack:
+            G[a, nv + a] = -1.0
+    for i in range(n):
+        for b in range(f):
+            a = nl + i * f + b
+            for c in range(dd):
+                G[a, i * dd + c] = faces[b, c]
+            h[a] = limit
+    status = qp_solve(H, qq, G, h, xq, work[o:], iwork)
+    if status == QP_SOLVED:
+        for c in range(nv):
+            sol[c] = xq[c]
+    return status
 
 
 # Every cached kernel above is keyed on all the compiled sources (backends._cache).
