@@ -172,6 +172,7 @@ def compute_metrics(
     status: str,
     event=None,
     overflowed: list | None = None,
+    extrema=None,
 ) -> dict:
     """All metrics of one run.
 
@@ -190,6 +191,10 @@ def compute_metrics(
     overflowed : list, optional
         Gets the names of the metrics that overflowed (``"control_effort"``,
         ``"min_obstacle_clearance[1]"``, ...), which are ``None``.
+    extrema : Extrema, optional
+        The minima over continuous time (:class:`formsim.integrate.extrema.Extrema`,
+        ``Solution.extrema``): ``min_agent_distance``, ``min_obstacle_clearance`` and C3
+        use them (with the event state); without, the minima over the samples.
 
     Returns
     -------
@@ -201,7 +206,7 @@ def compute_metrics(
     """
     with np.errstate(over="ignore", invalid="ignore"):  # overflows become None below
         metrics, clear, ef, ev, inside_zone, max_inc = _raw_metrics(
-            scenario, t, x, v, u, lyapunov, status, event
+            scenario, t, x, v, u, lyapunov, status, event, extrema
         )
     hit_obstacle = event is not None and event.obstacle is not None
     metrics["claims"] = _claims(
@@ -219,7 +224,7 @@ def compute_metrics(
     return metrics
 
 
-def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event):
+def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event, extrema=None):
     """The metrics as computed, overflows (inf, NaN) included; see :func:`compute_metrics`."""
     h = scenario.formation.distances
     ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
@@ -232,7 +237,19 @@ def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event):
         conv = float(t[0] if bad.size == 0 else t[bad[-1] + 1])
     x_all = x if event is None else np.concatenate([x, event.x[None]], axis=0)
 
-    clear = [float(ob.clearance(x_all).min()) for ob in scenario.obstacles]
+    if extrema is None:
+        clear = [float(ob.clearance(x_all).min()) for ob in scenario.obstacles]
+        min_dist = _min_pair_distance(x_all)
+    else:  # continuous time; the event state too (a contact on a failed step's chord)
+        x_end = x_all[-1:]
+        clear = [
+            min(c, float(ob.clearance(x_end).min()))
+            for c, ob in zip(extrema.clearance, scenario.obstacles, strict=True)
+        ]
+        min_dist = extrema.agent_distance
+        end = _min_pair_distance(x_end)
+        if min_dist is not None and end is not None:
+            min_dist = min(min_dist, end)
     if event is not None and event.obstacle is not None:
         clear[event.obstacle] = 0.0  # the located contact, δ = r up to root-finding error
     inside_zone = np.zeros(x.shape[0], dtype=bool)
@@ -246,7 +263,7 @@ def _raw_metrics(scenario, t, x, v, u, lyapunov, status, event):
         "formation_error": float(ef[-1]),
         "velocity_disagreement": float(ev[-1]),
         "convergence_time": conv,
-        "min_agent_distance": _min_pair_distance(x_all),
+        "min_agent_distance": min_dist,
         "min_obstacle_clearance": clear,
         "control_effort": effort,
         "lyapunov_initial": float(lyapunov[0]),

@@ -13,6 +13,7 @@ from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
 from .integrate.driver import output_grid
+from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import compute_metrics
 from .protocols import CBFFilter, Saturated
@@ -124,7 +125,7 @@ def simulate(
             tc.method,
             tc.rtol,
             tc.atol,
-            tc.dt,
+            _step_dt(tc),
             tc.max_steps,
             loop=loop,
             progress=progress,
@@ -143,10 +144,11 @@ def simulate(
             tc.method,
             rtol=tc.rtol,
             atol=tc.atol,
-            dt=tc.dt,
+            dt=_step_dt(tc),
             events=loop.events(),
             max_steps=tc.max_steps,
             progress=progress,
+            extrema=_tracker(scenario),
         )
     wall = _time.perf_counter() - start
     result = _package(scenario, loop, sol, wall, engine)
@@ -154,6 +156,20 @@ def simulate(
     # cache: both count in the wall time, so say which happened ("compiled", "loaded", None).
     result.stats["compiled"] = compiled
     return result
+
+
+def _step_dt(tc) -> float | None:
+    """The integrator's ``dt``: the step of ``rk4``; None (the first step from the
+    initial-step estimate of the stepper) for adaptive methods, so that their step
+    sequence, and every value from it, does not depend on the output interval."""
+    return tc.dt if tc.method == "rk4" else None
+
+
+def _tracker(scenario: Scenario) -> ExtremaTracker:
+    """The continuous-time minima of the run's distances (:mod:`formsim.integrate.extrema`)."""
+    obs = scenario.obstacles
+    centers = np.array([o.center for o in obs], dtype=float).reshape(len(obs), scenario.dim)
+    return ExtremaTracker(scenario.n, scenario.dim, centers, [o.radius for o in obs])
 
 
 def _stored_inputs(protocol, x, v, t, filtered: bool):
@@ -229,6 +245,9 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         during = protocol.infeasible
         protocol.infeasible = 0
     event, status, message = None, "ok", "reached t_final"
+    # The continuous-time minima cover the run up to its last step or its event; a run cut
+    # short at a sample (below) or a failed one keeps the minima over its samples.
+    extrema = sol.extrema if sol.status != "failed" else None
     merged = loop.first_coincidence(x) if loop.can_merge else None
     if merged is not None:
         # Agents that coincide at a stored sample the events' probes did not see (dense
@@ -237,6 +256,7 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         event = EventInfo("agents", float(t[k]), (i, j), None, x[k].copy(), v[k].copy())
         status, message = "collision", loop.coincidence_message(float(t[k]), i, j)
         x, v, t = x[:k], v[:k], t[:k]
+        extrema = None
     elif sol.status == "event":
         rec = sol.event
         xe, ve = loop.unpack(rec.y)
@@ -280,6 +300,7 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         status = "diverged"
         why = Outcome.QUANTITY_OVERFLOW.message(reason=words, t=t_bad)
         message = f"diverged after t={t_last:.6f} s: {why}"
+        extrema = None
         if cbf:  # count the kept samples only
             protocol.infeasible = 0
             protocol.control(x, v, t)
@@ -289,7 +310,9 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
             "between their probes may have been missed)"
         )
     overflowed: list[str] = []
-    metrics = compute_metrics(scenario, t, x, v, u, lyap, status, event, overflowed=overflowed)
+    metrics = compute_metrics(
+        scenario, t, x, v, u, lyap, status, event, overflowed=overflowed, extrema=extrema
+    )
     if overflowed:
         message += f" ({', '.join(overflowed)} overflowed: reported as null)"
     if cbf:
@@ -405,7 +428,7 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
             tc.method,
             tc.rtol,
             tc.atol,
-            tc.dt,
+            _step_dt(tc),
             tc.max_steps,
             keep_every=1,
         )

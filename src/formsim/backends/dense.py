@@ -90,6 +90,8 @@ from numba import njit, prange
 
 from ..integrate.driver import EVENT_PROBES, SCAN_BUDGET, STALL_WINDOW
 from ..integrate.events import EventRecord
+from ..integrate.extrema import MAX_DEGREE, POLY_SPLITS, Extrema
+from ..integrate.extrema import poly_min as _poly_min_py
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
 from ._cache import stamp
@@ -1187,6 +1189,143 @@ def _chord_event(
     return 0, 0.0
 
 
+# Exact extrema (formsim.integrate.extrema): the same function, compiled.
+_poly_min = njit(**_HOT)(_poly_min_py)
+
+
+def _ext_sizes(n_obstacles: int) -> tuple[int, int]:
+    """Lengths of the core's extrema vectors ``ext_f``, ``ext_i`` for ``m`` obstacles.
+
+    ``ext_f``: pair d², its time, per obstacle δ², its time, the span's end; ``ext_i``:
+    the pair (i, j), per obstacle the agent, the capped count.
+    """
+    return 3 + 2 * n_obstacles, 3 + n_obstacles
+
+
+@njit(**_HOT)
+def _extrema_start(t0, y, p, ext_f, ext_i):
+    """:meth:`ExtremaTracker.start <formsim.integrate.extrema.ExtremaTracker.start>`."""
+    n, d = p.n, p.d
+    m = p.centers.shape[0]
+    ext_f[0] = np.inf
+    ext_f[1] = t0
+    ext_i[0] = ext_i[1] = -1
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.0
+            for k in range(d):
+                t = y[i * d + k] - y[j * d + k]
+                s += t * t
+            if s < ext_f[0]:
+                ext_f[0], ext_i[0], ext_i[1] = s, i, j
+    for o in range(m):
+        best = np.inf
+        agent = 0
+        for i in range(n):
+            s = 0.0
+            for k in range(d):
+                t = y[i * d + k] - p.centers[o, k]
+                s += t * t
+            if s < best:
+                best, agent = s, i
+        ext_f[2 + o] = best
+        ext_f[2 + m + o] = t0
+        ext_i[2 + o] = agent
+    ext_f[2 + 2 * m] = t0
+    ext_i[2 + m] = 0
+
+
+@njit(**_HOT)
+def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext_i):
+    """:meth:`ExtremaTracker.step <formsim.integrate.extrema.ExtremaTracker.step>` over
+    ``[t0, t1]`` of the accepted step ``[t0, t0 + h]``: ``t1`` is the step's end or the
+    event, ``yend`` the state there; the interpolant is ``kind`` (``_QUARTIC``: ``Q``;
+    ``_HERMITE``: ``y0``, ``ystep``, ``f0``, ``f1``), rescaled to ``u in [0, 1]``."""
+    Ax, sig, R, s, bern, left, right, stk, lo, hi = xb
+    n, d = p.n, p.d
+    nd = n * d
+    m = p.centers.shape[0]
+    th = (t1 - t0) / h
+    q = 4 if kind == _QUARTIC else 3
+    for c in range(q):
+        sc = th ** (c + 1.0)
+        for j in range(nd):
+            if kind == _QUARTIC:
+                a = h * Q[c, j]
+            else:  # the cubic Hermite in monomial form, as position_coeffs
+                dx = ystep[j] - y0[j]
+                g0 = h * f0[j]
+                g1 = h * f1[j]
+                if c == 0:
+                    a = g0
+                elif c == 1:
+                    a = 3.0 * dx - 2.0 * g0 - g1
+                else:
+                    a = -2.0 * dx + g0 + g1
+            Ax[c, j] = a * sc
+    for i in range(n):  # σ_i = Σ_c c |A_c,i|
+        acc = 0.0
+        for c in range(q):
+            sq = 0.0
+            for k in range(d):
+                sq += Ax[c, i * d + k] * Ax[c, i * d + k]
+            acc = acc + (c + 1.0) * np.sqrt(sq)
+        sig[i] = acc
+    if n > 1:
+        M = np.sqrt(ext_f[0])
+        for i in range(n):
+            for j in range(i + 1, n):
+                d2 = 0.0
+                for k in range(d):
+                    t = yend[i * d + k] - yend[j * d + k]
+                    d2 += t * t
+                thr = M + (sig[i] + sig[j])
+                if not d2 < thr * thr:
+                    continue
+                rho = 0.0
+                for c in range(q):
+                    sq = 0.0
+                    for k in range(d):
+                        t = Ax[c, i * d + k] - Ax[c, j * d + k]
+                        sq += t * t
+                    rho = rho + (c + 1.0) * np.sqrt(sq)
+                if not np.sqrt(d2) - rho < M:
+                    continue
+                if d2 < ext_f[0]:
+                    ext_f[0], ext_f[1], ext_i[0], ext_i[1] = d2, t1, i, j
+                for k in range(d):
+                    R[0, k] = y0[i * d + k] - y0[j * d + k]
+                    for c in range(q):
+                        R[c + 1, k] = Ax[c, i * d + k] - Ax[c, j * d + k]
+                u, val, capped = _poly_min(R, q, ext_f[0], s, bern, stk, lo, hi, left, right)
+                if capped:
+                    ext_i[2 + m] += 1
+                if u >= 0.0:
+                    ext_f[0], ext_f[1], ext_i[0], ext_i[1] = val, t0 + u * (t1 - t0), i, j
+    for o in range(m):
+        M = np.sqrt(ext_f[2 + o])
+        for i in range(n):
+            d2 = 0.0
+            for k in range(d):
+                t = yend[i * d + k] - p.centers[o, k]
+                d2 += t * t
+            thr = M + sig[i]
+            if not d2 < thr * thr:
+                continue
+            if d2 < ext_f[2 + o]:
+                ext_f[2 + o], ext_f[2 + m + o], ext_i[2 + o] = d2, t1, i
+            for k in range(d):
+                R[0, k] = y0[i * d + k] - p.centers[o, k]
+                for c in range(q):
+                    R[c + 1, k] = Ax[c, i * d + k]
+            u, val, capped = _poly_min(R, q, ext_f[2 + o], s, bern, stk, lo, hi, left, right)
+            if capped:
+                ext_i[2 + m] += 1
+            if u >= 0.0:
+                ext_f[2 + o], ext_f[2 + m + o], ext_i[2 + o] = val, t0 + u * (t1 - t0), i
+    ext_f[2 + 2 * m] = t1
+
+
 @njit(inline="always", **_JIT)
 def _solve_core(
     method,
@@ -1209,6 +1348,8 @@ def _solve_core(
     info_f,
     ctl,
     slot,
+    ext_f,
+    ext_i,
 ):
     """:func:`formsim.integrate.solve` of ``ClosedLoop`` with its events, compiled.
 
@@ -1220,7 +1361,8 @@ def _solve_core(
     (event time or the time of a failure at a finite state, failure data, time of
     ``nf``). ``ctl`` is shared with a watching thread (:class:`_Watch`): the loop stops
     (status ``INTERRUPTED``) once ``ctl[0]`` is not 0, and writes its time to
-    ``ctl[2 + slot]`` at every step.
+    ``ctl[2 + slot]`` at every step. ``ext_f``, ``ext_i`` get the exact extrema
+    (:func:`_extrema_step`; layout in :func:`_ext_sizes`).
     """
     m = y0.size
     n, d = p.n, p.d
@@ -1250,6 +1392,19 @@ def _solve_core(
         np.empty(64),
     )
     ints = (np.empty(96, dtype=np.int64), np.empty((3, 64), dtype=np.int64))
+    size = 2 * MAX_DEGREE + 1
+    xb = (
+        np.empty((4, m)),
+        np.empty(n),
+        np.empty((MAX_DEGREE + 1, d)),
+        np.empty(size),
+        np.empty(size),
+        np.empty(size),
+        np.empty(size),
+        np.empty((POLY_SPLITS + 2, size)),
+        np.empty(POLY_SPLITS + 2),
+        np.empty(POLY_SPLITS + 2),
+    )
     _run(
         method,
         t_eval,
@@ -1275,6 +1430,9 @@ def _solve_core(
         mats,
         vecs,
         ints,
+        xb,
+        ext_f,
+        ext_i,
     )
 
 
@@ -1304,6 +1462,9 @@ def _run(
     mats,
     vecs,
     ints,
+    xb,
+    ext_f,
+    ext_i,
 ):
     """The integration loop of :func:`_solve_core`, on preallocated buffers (no allocation,
     so it runs without reference counting)."""
@@ -1322,6 +1483,7 @@ def _run(
     sd, stk = ints
     _copy(y, y0)
     _copy(yold, y0)
+    _extrema_start(t0, y0, p, ext_f, ext_i)
     nf[0] = 0.0
     first_bad = _store(0, y0, out, ke, ylast, -1)
     n_out = 1
@@ -1465,7 +1627,7 @@ def _run(
             status = FAIL_NONFINITE
             fa = t_before
             break
-        if adaptive and (code_obs or code_agt or n_out < T):
+        if adaptive:  # the events, the samples and the extrema read it
             _dense_q(K, Q)
         for code in (code_obs, code_agt):
             if code == 0:
@@ -1484,6 +1646,9 @@ def _run(
                 rec, rec_t = code, th
                 _copy(evy, ycand)
         t_stop = rec_t if rec else t
+        # the exact extrema over the step, up to the event if there is one
+        yend = evy if rec else y
+        _extrema_step(kind, t_old, t_stop, h_last, yold, y, yend, fold, f, Q, p, xb, ext_f, ext_i)
         while n_out < T and (t_eval[n_out] < t_stop or (rec == 0 and t_eval[n_out] == t_stop)):
             tk = t_eval[n_out]
             if tk == t:
@@ -1545,6 +1710,8 @@ def _solve_one(
     ctl,
     slot,
     mark_done,
+    ext_f,
+    ext_i,
 ):
     """One run; ``nch`` None: serial right-hand side, an int: threaded over agents.
 
@@ -1572,6 +1739,8 @@ def _solve_one(
         info_f,
         ctl,
         slot,
+        ext_f,
+        ext_i,
     )
     if mark_done:
         ctl[1] = 1.0
@@ -1597,6 +1766,8 @@ def _solve_batch(
     info_i,
     info_f,
     ctl,
+    ext_f,
+    ext_i,
 ):
     """Runs ``b`` of ``Y0`` in parallel (``prange``), each exactly :func:`_solve_one`;
     run ``b`` writes its time to ``ctl[2 + b]``, and ``ctl[1] = 1`` marks the end."""
@@ -1623,6 +1794,8 @@ def _solve_batch(
             ctl,
             b,
             False,
+            ext_f[b],
+            ext_i[b],
         )
     ctl[1] = 1.0
 
@@ -1630,6 +1803,11 @@ def _solve_batch(
 # ----------------------------------------------------------------------------------
 # Python entry points
 # ----------------------------------------------------------------------------------
+
+
+def _radii(scenario) -> list[float]:
+    """The obstacles' radii (m), in order."""
+    return [float(o.radius) for o in scenario.obstacles]
 
 
 def _method_code(method: str) -> int:
@@ -1668,7 +1846,23 @@ def _message(scenario, ii, ff, max_steps: int) -> str:
     return message
 
 
-def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
+def _extrema(ext_f, ext_i, radii) -> Extrema:
+    """The core's extrema vectors as an :class:`~formsim.integrate.extrema.Extrema`."""
+    m = len(radii)
+    pair = None if ext_i[0] < 0 else (int(ext_i[0]), int(ext_i[1]))
+    return Extrema(
+        None if pair is None else math.sqrt(float(ext_f[0])),
+        None if pair is None else float(ext_f[1]),
+        pair,
+        tuple(float(np.sqrt(ext_f[2 + k]) - radii[k]) for k in range(m)),
+        tuple(float(ext_f[2 + m + k]) for k in range(m)),
+        tuple(int(ext_i[2 + k]) for k in range(m)),
+        float(ext_f[2 + 2 * m]),
+        int(ext_i[2 + m]),
+    )
+
+
+def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps, ext_f, ext_i):
     """A :class:`formsim.integrate.Solution` from the core's outputs (``ys``: (>= n_out, m))."""
     from ..integrate import Solution
 
@@ -1697,6 +1891,7 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
         int(ii[I_NREJ]),
         int(ii[I_SCAN]),
         failure,
+        _extrema(ext_f, ext_i, _radii(scenario)),
     )
 
 
@@ -1876,13 +2071,15 @@ def solve_compiled(
     ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
     ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
     ctl = np.zeros(3)  # interrupt flag, done, time
+    nef, nei = _ext_sizes(p.centers.shape[0])
+    ext_f, ext_i = np.zeros(nef), np.zeros(nei, dtype=np.int64)
     args = (code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
-    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True)
+    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True, ext_f, ext_i)
     _WATCH.call(_solve_one, args, ctl, progress)
     _raise_if_interrupted(ii[I_STATUS])
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
-    return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps))
+    return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps), ext_f, ext_i)
 
 
 @dataclass(frozen=True)
@@ -1911,6 +2108,8 @@ class BatchSolution:
     trajectories : (B, ceil(T / keep_every), m) or None
         Samples ``0, k, 2k, ...`` of ``t`` (``k = keep_every``); run ``b`` has
         ``ceil(n_out[b] / k)`` valid rows.
+    ext_f, ext_i : (B, 3 + 2 m), (B, 3 + m)
+        The exact extrema of each run (:meth:`extrema`; layout in ``_ext_sizes``).
     """
 
     y_final: np.ndarray
@@ -1933,6 +2132,8 @@ class BatchSolution:
     nonfinite: np.ndarray
     scenario: object
     max_steps: int
+    ext_f: np.ndarray
+    ext_i: np.ndarray
 
     def solution(self, b: int):
         """Run ``b`` as the :class:`~formsim.integrate.Solution` :func:`solve_compiled`
@@ -1947,7 +2148,13 @@ class BatchSolution:
             self.info_f[b],
             self.event_y[b],
             self.max_steps,
+            self.ext_f[b],
+            self.ext_i[b],
         )
+
+    def extrema(self, b: int) -> Extrema:
+        """The exact extrema of run ``b`` (:attr:`Solution.extrema`)."""
+        return _extrema(self.ext_f[b], self.ext_i[b], _radii(self.scenario))
 
     def last_nonfinite(self, b: int):
         """``ClosedLoop.last_nonfinite`` of run ``b`` (``(t, y)`` or None)."""
@@ -1993,8 +2200,10 @@ def solve_batch_compiled(
     ylast, evy, nf = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m + 2))
     ii, ff = np.zeros((B, _NI), dtype=np.int64), np.zeros((B, _NF))
     ctl = np.zeros(2 + B)  # interrupt flag, done, each run's time
+    nef, nei = _ext_sizes(p.centers.shape[0])
+    ext_f, ext_i = np.zeros((B, nef)), np.zeros((B, nei), dtype=np.int64)
     args = (code, t_eval, Y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
-    args += (int(max_steps), p, out, ke, ylast, evy, nf, ii, ff, ctl)
+    args += (int(max_steps), p, out, ke, ylast, evy, nf, ii, ff, ctl, ext_f, ext_i)
     _WATCH.call(_solve_batch, args, ctl)
     _raise_if_interrupted(ii[:, I_STATUS])
     status = ii[:, I_STATUS].copy()
@@ -2032,6 +2241,8 @@ def solve_batch_compiled(
         nf,
         scenario,
         int(max_steps),
+        ext_f,
+        ext_i,
     )
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .events import Event, EventRecord
+from .extrema import Extrema, ExtremaTracker, position_coeffs
 from .outcomes import CHORD_NOTE, Outcome
 from .rk import RK4, DormandPrince, StepFailed, fixed_step_count, step_floor
 
@@ -68,6 +69,10 @@ class Solution:
         ``(t, y)`` where the integration gave up on a finite state (step-size collapse:
         ``STEP_UNDERFLOW`` or ``STEP_STALLED``; ``MAX_STEPS``; a scipy solver that raised),
         for the diagnosis (:meth:`formsim.dynamics.ClosedLoop.stiffest`); None otherwise.
+    extrema : Extrema or None
+        With ``solve(..., extrema=tracker)``: the minima of the pair distances and
+        obstacle clearances over continuous time, from every accepted step's dense
+        output up to the last accepted step or the event (:mod:`formsim.integrate.extrema`).
     """
 
     t: np.ndarray
@@ -80,6 +85,7 @@ class Solution:
     nrejected: int
     scan_capped: int = 0
     failure: tuple[float, np.ndarray] | None = None
+    extrema: Extrema | None = None
 
 
 def output_grid(t_final: float, dt: float) -> np.ndarray:
@@ -127,6 +133,7 @@ def solve(
     max_steps: int = 10_000_000,
     max_step: float = np.inf,
     progress: Callable[[float], None] | None = None,
+    extrema: ExtremaTracker | None = None,
 ) -> Solution:
     """Integrate ``dy/dt = fun(t, y)`` from ``t_eval[0]`` and sample it on ``t_eval``.
 
@@ -158,6 +165,10 @@ def solve(
         accepted steps whose pace cannot reach the end within ``max_steps``.
     progress
         Called with the current time after every accepted step.
+    extrema
+        An :class:`~formsim.integrate.extrema.ExtremaTracker`: every accepted step's
+        dense output (up to the event, in the step with one) goes to it, and
+        ``Solution.extrema`` holds its result. The step sequence does not depend on it.
 
     Returns
     -------
@@ -170,13 +181,15 @@ def solve(
     # a run's outcome (a failed or collapsed step, worded below), not a warning.
     with np.errstate(all="ignore"):
         return _solve(
-            fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step, progress
-        )
+            fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step,
+            progress, extrema,
+        )  # fmt: skip
 
 
 def _solve(
-    fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step, progress
-):
+    fun, t_eval, y0, method, rtol, atol, dt, adaptive, events, max_steps, max_step, progress,
+    tracker,
+):  # fmt: skip
     """The body of :func:`solve`."""
     t_eval = np.asarray(t_eval, dtype=float)
     y0 = np.asarray(y0, dtype=float)
@@ -186,6 +199,8 @@ def _solve(
     n_out = 1
     g_prev = [ev.g(t0, y0) for ev in events]
     status, message, record = Outcome.OK.status, Outcome.OK.message(), None
+    if tracker is not None:
+        tracker.start(t0, y0)
     with np.errstate(all="ignore"):
         f0 = np.asarray(fun(t0, y0), dtype=float)
     if not np.isfinite(f0).all():
@@ -199,6 +214,7 @@ def _solve(
             1,
             0,
             0,
+            extrema=tracker.result() if tracker is not None else None,
         )
     stepper = _make_stepper(method, fun, t0, y0, t_end, rtol, atol, dt, max_step, adaptive)
     scipy_stepper = method.startswith("scipy:")
@@ -223,7 +239,7 @@ def _solve(
                 failure = (stepper.t, stepper.y.copy())
                 break
             t_window = stepper.t
-        t_before = stepper.t
+        t_before, y_before = stepper.t, np.array(stepper.y, copy=True)
         try:
             with np.errstate(all="ignore"):
                 msg = stepper.step()
@@ -265,7 +281,8 @@ def _solve(
             outcome = Outcome.STEP_NONFINITE
             status, message = outcome.status, outcome.message(t=t_before)
             break
-        dense = stepper.dense_output() if events or n_out < t_eval.size else None
+        want = events or n_out < t_eval.size or tracker is not None
+        dense = stepper.dense_output() if want else None
         t_stop, y_stop = stepper.t, stepper.y
         for k, ev in enumerate(events):
             hit, capped = _locate(ev, dense, t_before, stepper.t, stepper.y, g_prev[k])
@@ -275,6 +292,10 @@ def _solve(
         if record is not None:
             t_stop, y_stop = record.t, record.y
             status, message = "event", record.message
+        if tracker is not None:  # the step up to its end, or up to the event
+            npos = tracker.n * tracker.d
+            A = position_coeffs(dense, t_before, t_stop, npos)
+            tracker.step(t_before, t_stop, y_before, y_stop, A)
         # Grid points in (t_before, t_stop]; before an event, only those strictly earlier.
         while n_out < t_eval.size and (
             t_eval[n_out] < t_stop or (record is None and t_eval[n_out] == t_stop)
@@ -307,6 +328,7 @@ def _solve(
         int(getattr(stepper, "nrejected", 0)),
         scan_capped,
         failure if status == "failed" else None,
+        tracker.result() if tracker is not None else None,
     )
 
 
