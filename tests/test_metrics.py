@@ -42,9 +42,12 @@ def test_metrics_values_are_consistent(paper_b_result):
     )
     pair = np.linalg.norm(r.x[:, :, None] - r.x[:, None], axis=-1)
     pair[:, np.arange(4), np.arange(4)] = np.inf
-    assert m["min_agent_distance"] == pytest.approx(pair.min(), rel=1e-12)
-    clear = [float(o.clearance(r.x).min()) for o in sc.obstacles]
-    assert m["min_obstacle_clearance"] == pytest.approx(clear, rel=1e-12)
+    # Minima over continuous time (formsim.integrate.extrema): at most the sampled ones,
+    # and within what the motion covers in one output interval (0.01 s, speeds < 1 m/s).
+    assert pair.min() - 0.01 < m["min_agent_distance"] <= pair.min()
+    clear = np.array([float(o.clearance(r.x).min()) for o in sc.obstacles])
+    got = np.array(m["min_obstacle_clearance"])
+    assert np.all(got <= clear) and np.all(clear - got < 0.01)
     effort = np.trapezoid((r.u**2).sum(axis=(1, 2)), r.t)
     assert m["control_effort"] == pytest.approx(effort, rel=1e-12)
     v0 = build_protocol(sc).lyapunov(sc.positions, sc.velocities)
