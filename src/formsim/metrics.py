@@ -53,12 +53,15 @@ METRICS: dict[str, Metric] = {
         "earliest output time after which both errors stay below their tolerances; None if never",
     ),
     "min_agent_distance": Metric(
-        "m", "min inter-agent distance", "min over time and pairs of ||x_i - x_j||"
+        "m",
+        "min inter-agent distance",
+        "min over continuous time (each step's dense output) and pairs of ||x_i - x_j||",
     ),
     "min_obstacle_clearance": Metric(
         "m",
         "min obstacle clearance",
-        "per obstacle, min over time and agents of δ_ik - r_k (0 at a located contact)",
+        "per obstacle, min over continuous time (each step's dense output) and agents of "
+        "δ_ik - r_k (0 at a located contact)",
     ),
     "control_effort": Metric(
         "m²/s³", "control effort", "∫ Σ_i ||u_i||² dt (trapezoid rule on the output grid)"

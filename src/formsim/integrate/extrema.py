@@ -404,9 +404,7 @@ class ExtremaTracker:
     def result(self) -> Extrema:
         """The minima so far as an :class:`Extrema`."""
         dist = math.sqrt(self.pair_d2) if self.pair is not None else None
-        clear = tuple(
-            float(np.sqrt(d2) - r) for d2, r in zip(self.obs_d2, self.radii, strict=True)
-        )
+        clear = tuple(float(np.sqrt(d2) - r) for d2, r in zip(self.obs_d2, self.radii, strict=True))
         return Extrema(
             dist,
             self.pair_t,
