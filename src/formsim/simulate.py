@@ -125,7 +125,7 @@ def simulate(
             tc.method,
             tc.rtol,
             tc.atol,
-            _step_dt(tc),
+            tc.dt,
             tc.max_steps,
             loop=loop,
             progress=progress,
@@ -144,7 +144,7 @@ def simulate(
             tc.method,
             rtol=tc.rtol,
             atol=tc.atol,
-            dt=_step_dt(tc),
+            dt=tc.dt,
             events=loop.events(),
             max_steps=tc.max_steps,
             progress=progress,
@@ -156,13 +156,6 @@ def simulate(
     # cache: both count in the wall time, so say which happened ("compiled", "loaded", None).
     result.stats["compiled"] = compiled
     return result
-
-
-def _step_dt(tc) -> float | None:
-    """The integrator's ``dt``: the step of ``rk4``; None (the first step from the
-    initial-step estimate of the stepper) for adaptive methods, so that their step
-    sequence, and every value from it, does not depend on the output interval."""
-    return tc.dt if tc.method == "rk4" else None
 
 
 def _tracker(scenario: Scenario) -> ExtremaTracker:
@@ -428,7 +421,7 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int):
             tc.method,
             tc.rtol,
             tc.atol,
-            _step_dt(tc),
+            tc.dt,
             tc.max_steps,
             keep_every=1,
         )
