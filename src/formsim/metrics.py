@@ -66,12 +66,15 @@ METRICS: dict[str, Metric] = {
         "earliest output time after which both errors stay below their tolerances; None if never",
     ),
     "min_agent_distance": Metric(
-        "m", "min inter-agent distance", "min over time and pairs of ||x_i - x_j||"
+        "m",
+        "min inter-agent distance",
+        "min over continuous time (each step's dense output) and pairs of ||x_i - x_j||",
     ),
     "min_obstacle_clearance": Metric(
         "m",
         "min obstacle clearance",
-        "per obstacle, min over time and agents of δ_ik - r_k (0 at a located contact)",
+        "per obstacle, min over continuous time (each step's dense output) and agents of "
+        "δ_ik - r_k (0 at a located contact)",
     ),
     "control_effort": Metric(
         "m²/s³", "control effort", "∫ Σ_i ||u_i||² dt (trapezoid rule on the output grid)"
@@ -396,13 +399,14 @@ def metrics_from_series(
         ``"ok"``, ``"collision"`` or ``"diverged"``.
     event : EventInfo or None
         Where the run stopped; its state counts for distances and clearances.
-    extrema : Mapping, optional
-        Minima over the run in continuous time, replacing those over the samples:
-        ``"min_agent_distance"`` (float) and/or ``"min_obstacle_clearance"`` (one float
-        per obstacle). The event state still counts, and a located obstacle contact is 0.
     overflowed : list, optional
         Gets the names of the metrics that overflowed (``"control_effort"``,
         ``"min_obstacle_clearance[1]"``, ...), which are ``None``.
+    extrema : Extrema, optional
+        The minima over continuous time (:class:`formsim.integrate.extrema.Extrema`,
+        ``Solution.extrema``): ``min_agent_distance``, ``min_obstacle_clearance`` and C3
+        use them (the event state still counts, and a located obstacle contact is 0);
+        without, the minima over the samples.
 
     Returns
     -------
@@ -413,7 +417,7 @@ def metrics_from_series(
     """
     with np.errstate(over="ignore", invalid="ignore"):  # overflows become None below
         metrics, clear, inside_zone, max_inc = _raw_metrics(
-            scenario, t, series, status, event, extrema or {}
+            scenario, t, series, status, event, extrema
         )
     ef, ev = series.formation_error, series.velocity_disagreement
     hit_obstacle = event is not None and event.obstacle is not None
@@ -465,14 +469,14 @@ def _raw_metrics(scenario, t, series: Series, status, event, extrema):
         conv = float(t[0] if bad.size == 0 else t[bad[-1] + 1])
 
     n_obs = len(scenario.obstacles)
-    if "min_obstacle_clearance" in extrema:
-        clear = [float(c) for c in extrema["min_obstacle_clearance"]]
+    if extrema is not None:  # continuous time (formsim.integrate.extrema)
+        clear = [float(c) for c in extrema.clearance]
     else:
         clear = [float(series.clearance[:, k].min()) for k in range(n_obs)]
     if scenario.n < 2:
         dmin = None
-    elif "min_agent_distance" in extrema:
-        dmin = float(extrema["min_agent_distance"])
+    elif extrema is not None and extrema.agent_distance is not None:
+        dmin = float(extrema.agent_distance)
     else:
         dmin = float(series.min_pair_distance.min())
     if event is not None:  # the event's state counts too

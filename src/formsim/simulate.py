@@ -14,6 +14,7 @@ from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
 from .integrate.driver import output_grid
+from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
 from .protocols import CBFFilter, Saturated
@@ -157,6 +158,7 @@ def simulate(
             events=loop.events(),
             max_steps=tc.max_steps,
             progress=progress,
+            extrema=_tracker(scenario),
         )
     wall = _time.perf_counter() - start
     result = _package(scenario, loop, sol, wall, engine)
@@ -166,6 +168,13 @@ def simulate(
     # Why "auto" ran the numpy reference (None when it ran compiled or numpy was asked for).
     result.stats["fallback"] = compiled_supported(scenario) if backend == "auto" else None
     return result
+
+
+def _tracker(scenario: Scenario) -> ExtremaTracker:
+    """The continuous-time minima of the run's distances (:mod:`formsim.integrate.extrema`)."""
+    obs = scenario.obstacles
+    centers = np.array([o.center for o in obs], dtype=float).reshape(len(obs), scenario.dim)
+    return ExtremaTracker(scenario.n, scenario.dim, centers, [o.radius for o in obs])
 
 
 def _first_overflow(series: Series, v):
@@ -199,16 +208,21 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str) -> Series:
     return series_numpy(scenario, protocol, t, x, v, filtered)
 
 
-def _metrics(scenario, t, series: Series, status, event, message: str, scan_capped: int):
-    """``(metrics, message)``: the metrics of the series, and the message with the notes
-    of a capped event scan and of the metrics that overflowed."""
+def _metrics(
+    scenario, t, series: Series, status, event, message: str, scan_capped: int, extrema=None
+):
+    """``(metrics, message)``: the metrics of the series (with the continuous-time minima
+    ``extrema``, if any), and the message with the notes of a capped event scan and of the
+    metrics that overflowed."""
     if scan_capped:
         message += (
             f" (the event scan ran out of its budget in {scan_capped} steps: a contact "
             "between their probes may have been missed)"
         )
     overflowed: list[str] = []
-    metrics = metrics_from_series(scenario, t, series, status, event, overflowed=overflowed)
+    metrics = metrics_from_series(
+        scenario, t, series, status, event, extrema=extrema, overflowed=overflowed
+    )
     if overflowed:
         message += f" ({', '.join(overflowed)} overflowed: reported as null)"
     return metrics, message
@@ -232,6 +246,9 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         during = protocol.infeasible
         protocol.infeasible = 0
     event, status, message = None, "ok", "reached t_final"
+    # The continuous-time minima cover the run up to its last step or its event; a run cut
+    # short at a sample (below) or a failed one keeps the minima over its samples.
+    extrema = sol.extrema if sol.status != "failed" else None
     merged = loop.first_coincidence(x) if loop.can_merge else None
     if merged is not None:
         # Agents that coincide at a stored sample the events' probes did not see (dense
@@ -240,6 +257,7 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         event = EventInfo("agents", float(t[k]), (i, j), None, x[k].copy(), v[k].copy())
         status, message = "collision", loop.coincidence_message(float(t[k]), i, j)
         x, v, t = x[:k], v[:k], t[:k]
+        extrema = None
     elif sol.status == "event":
         rec = sol.event
         xe, ve = loop.unpack(rec.y)
@@ -281,10 +299,13 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
         status = "diverged"
         why = Outcome.QUANTITY_OVERFLOW.message(reason=words, t=t_bad)
         message = f"diverged after t={t_last:.6f} s: {why}"
+        extrema = None
         if cbf:  # count the kept samples only
             protocol.infeasible = 0
             protocol.control(x, v, t)
-    metrics, message = _metrics(scenario, t, series, status, event, message, sol.scan_capped)
+    metrics, message = _metrics(
+        scenario, t, series, status, event, message, sol.scan_capped, extrema
+    )
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
@@ -455,6 +476,7 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int, final: b
                         None,
                         "reached t_final",
                         int(bs.info_i[k, I_SCAN]),
+                        bs.extrema(k),
                     )
                     y = bs.trajectories[k, n_out - 1]
                     xf = y[:m].reshape(scenario.n, scenario.dim).copy()
