@@ -12,6 +12,7 @@ import formsim as fs
 from formsim import load_scenario
 from formsim.backends.series import series_compiled, supported
 from formsim.dynamics import ClosedLoop
+from formsim.integrate.extrema import Extrema
 from formsim.metrics import Series, compute_metrics, metrics_from_series, series_numpy
 from formsim.scenario import scenario_from_dict
 
@@ -57,8 +58,19 @@ def test_series_then_metrics_equals_compute_metrics():
     sc = load_scenario("paper-b", overrides={"time.t_final": 6.0})
     r = fs.simulate(sc, backend="numpy")
     series = series_numpy(sc, ClosedLoop(sc).protocol, r.t, r.x, r.v, False)
-    assert metrics_from_series(sc, r.t, series, r.status, r.event) == r.metrics
-    assert compute_metrics(sc, r.t, r.x, r.v, r.u, r.lyapunov, r.status, r.event) == r.metrics
+    sampled = metrics_from_series(sc, r.t, series, r.status, r.event)
+    assert compute_metrics(sc, r.t, r.x, r.v, r.u, r.lyapunov, r.status, r.event) == sampled
+    # The run's minima are over continuous time (formsim.integrate.extrema); over the
+    # samples they can only be larger. Everything else is the same.
+    exact = ("min_agent_distance", "min_obstacle_clearance", "claims")
+    assert {k: v for k, v in sampled.items() if k not in exact} == {
+        k: v for k, v in r.metrics.items() if k not in exact
+    }
+    assert r.metrics["min_agent_distance"] <= sampled["min_agent_distance"]
+    for got, want in zip(
+        r.metrics["min_obstacle_clearance"], sampled["min_obstacle_clearance"], strict=True
+    ):
+        assert got <= want
 
 
 @pytest.mark.parametrize("name", ["paper-b", "paper-b-tracking"])
@@ -99,7 +111,17 @@ def test_extrema_override_the_sample_minima():
     series = series_compiled(sc, r.t, r.x, r.v)
     dmin = r.metrics["min_agent_distance"]
     clear = r.metrics["min_obstacle_clearance"]
-    lower = {"min_agent_distance": dmin - 0.01, "min_obstacle_clearance": [c - 0.02 for c in clear]}
+    m_obs = len(clear)
+    lower = Extrema(
+        agent_distance=dmin - 0.01,
+        agent_time=1.0,
+        agent_pair=(0, 1),
+        clearance=tuple(c - 0.02 for c in clear),
+        clearance_time=(1.0,) * m_obs,
+        clearance_agent=(0,) * m_obs,
+        t_end=float(r.t[-1]),
+        capped=0,
+    )
     m = metrics_from_series(sc, r.t, series, r.status, r.event, extrema=lower)
     assert m["min_agent_distance"] == pytest.approx(dmin - 0.01)
     assert m["min_obstacle_clearance"] == pytest.approx([c - 0.02 for c in clear])
