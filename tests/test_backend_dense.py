@@ -144,7 +144,7 @@ def test_unsupported_raise_not_implemented():
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(user)
     with pytest.raises(NotImplementedError):
-        C.params_from_scenario(_paper(protocol__name="linear-consensus"))
+        C.params_from_scenario(_paper(protocol__name="linear-consensus+cbf"))
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(_paper(actuator__u_max=5.0))
     with pytest.raises(NotImplementedError):
@@ -504,6 +504,7 @@ def test_status_codes_and_messages_come_from_the_outcomes_table():
         C.OK: "ok",
         C.EVENT_OBSTACLE: "event",
         C.EVENT_AGENTS: "event",
+        C.EVENT_COINCIDE: "event",
         **{code: "failed" for code in range(C.FAIL_FIXED, C.FAIL_INIT + 1)},
     }
     sc = load_scenario("paper-b")
@@ -517,6 +518,7 @@ def test_status_codes_and_messages_come_from_the_outcomes_table():
         C.EVENT_AGENTS: Outcome.EVENT_AGENTS.message(
             t=1.25, i=3, j=1, distance=sc.collision_distance
         ),
+        C.EVENT_COINCIDE: Outcome.EVENT_COINCIDE.message(t=1.25, i=3, j=1),
         C.FAIL_FIXED: "non-finite state in the fixed step from t=0.5 to t=3.75",
         C.FAIL_UNDERFLOW: "step size fell below 0.5 s at t=3.75",
         C.FAIL_MAXSTEPS: "gave up after 12 steps at t=0.5 s",
@@ -527,7 +529,8 @@ def test_status_codes_and_messages_come_from_the_outcomes_table():
     for code, text in want.items():
         for chord in (0, 1):
             ii[C.I_STATUS], ii[C.I_CHORD] = code, chord
-            note = CHORD_NOTE if chord and code in (C.EVENT_OBSTACLE, C.EVENT_AGENTS) else ""
+            events = (C.EVENT_OBSTACLE, C.EVENT_AGENTS, C.EVENT_COINCIDE)
+            note = CHORD_NOTE if chord and code in events else ""
             assert C._message(sc, ii, ff, 12) == text + note
 
 

@@ -1,7 +1,8 @@
 """Compiled engines and the choice among them.
 
-``dense``: the paper protocol's all-pairs right-hand side fused with the RK4 and
-DP5(4) loops, events and sampling (numba). ``sparse``: large swarms on a CSR
+``dense``: the all-pairs right-hand side of the paper protocol (and, from ``rivals``,
+of the linear-consensus and Olfati-Saber laws) fused with the RK4 and DP5(4) loops,
+events and sampling (numba). ``sparse``: large swarms on a CSR
 neighbour graph with an obstacle cell list (numba). The numpy reference path
 (:mod:`formsim.dynamics` with :mod:`formsim.integrate`) is the readable twin of
 ``dense``. This module holds the one support check that decides which runs.
@@ -17,16 +18,26 @@ from ..errors import FormsimError
 if TYPE_CHECKING:
     from ..scenario import Scenario
 
-__all__ = ["BACKENDS", "compiled_supported", "select_backend", "compile_count"]
+__all__ = [
+    "BACKENDS",
+    "COMPILED_PROTOCOLS",
+    "compiled_supported",
+    "select_backend",
+    "compile_count",
+]
 
 BACKENDS = ("auto", "numba", "numpy")
+#: The protocols the dense engine compiles (``dense.LAW_CODES``; without ``+cbf``).
+COMPILED_PROTOCOLS = ("paper", "linear-consensus", "olfati-saber")
 
 
 def compiled_supported(scenario: Scenario) -> str | None:
     """``None`` if the numba backend runs this scenario, else the reason it cannot."""
     p = scenario.protocol
-    if p.name != "paper":
-        return f"protocol {p.name!r} (only 'paper' is compiled)"
+    if p.cbf:
+        return "the CBF safety filter"
+    if p.base not in COMPILED_PROTOCOLS:
+        return f"protocol {p.name!r} (only {', '.join(map(repr, COMPILED_PROTOCOLS))} are compiled)"
     if scenario.actuator.u_max is not None:
         return "actuator saturation"
     if not isinstance(p.kernel, str):

@@ -125,10 +125,15 @@ FAIL_STALLED, FAIL_INIT = 8, 9
 # Not a way a run ends: the loop stopped on the interrupt flag (``ctl[0]``), and the
 # Python entry points raise KeyboardInterrupt (see _Watch).
 INTERRUPTED = 10
+# Two agents at distance 0: ClosedLoop's event for laws that can merge agents (every one
+# but the unsaturated paper protocol) when there is no collision distance. The code of an
+# event in the loop is its status.
+EVENT_COINCIDE = 11
 _OUTCOMES = {
     OK: (Outcome.OK, ()),
     EVENT_OBSTACLE: (Outcome.EVENT_OBSTACLE, ()),
     EVENT_AGENTS: (Outcome.EVENT_AGENTS, ()),
+    EVENT_COINCIDE: (Outcome.EVENT_COINCIDE, ()),
     FAIL_FIXED: (Outcome.FIXED_STEP_NONFINITE, ("t0", "t1")),
     FAIL_UNDERFLOW: (Outcome.STEP_UNDERFLOW, ("min_step", "t")),
     FAIL_MAXSTEPS: (Outcome.MAX_STEPS, ("t",)),
@@ -165,6 +170,40 @@ _DP_INIT_EXPONENT = 1.0 / (DormandPrince.order + 1)
 _EPS4 = 4 * np.finfo(float).eps
 _LAST_STEP_SLACK = LAST_STEP_SLACK  # rk.fixed_step_end's rule, applied in _run
 
+#: The integer code of each compiled law (``CompiledParams.law``): the paper's eq. (16)
+#: here, the rivals in :mod:`formsim.backends.rivals`.
+LAW_CODES = {"paper": 0, "linear-consensus": 1, "olfati-saber": 2}
+LAW_PAPER, LAW_LINEAR_CONSENSUS, LAW_OLFATI_SABER = 0, 1, 2
+
+# Slots of the right-hand-side workspace (_workspace): X (d, n) positions, F (d, n), Fv,
+# Fo (n, d), Vr (1, d), S (1, n) scratch, U (n, d), W (n, 4d) scratch, Lr (2, d).
+WS_X, WS_F, WS_FV, WS_FO, WS_VR, WS_S, WS_U, WS_W, WS_LR = range(9)
+
+#: Where each law leaves its terms (the names of its ``Protocol.terms``) in the
+#: workspace after a right-hand side, ``{law code: ((term name, slot), ...)}``. A term
+#: the scenario lacks (no reference) is not in its protocol's ``terms``. Each slot reads:
+#:
+#: ======  =======  =================================================================
+#: slot    shape    term ``u_i`` (``i`` an agent, ``k`` a component)
+#: ======  =======  =================================================================
+#: WS_F    (d, n)   formation (eq. 10): ``-F[k, i]``
+#: WS_FV   (n, d)   velocity consensus (eq. 11): ``-Fv[i, k]``
+#: WS_FO   (n, d)   obstacle (eq. 15): ``-Fo[i, k]``
+#: WS_VR   (1, d)   ``v_ref(t)``; reference: ``-k_r (v_i - Vr[0])`` where ``ref_mask[i]``,
+#:                  else 0
+#: WS_U    (n, d)   the rival's own term, as is: ``U[i, k]`` (consensus, olfati-saber)
+#: ======  =======  =================================================================
+TERM_SLOTS = {
+    LAW_PAPER: (
+        ("formation", WS_F),
+        ("velocity", WS_FV),
+        ("obstacle", WS_FO),
+        ("reference", WS_VR),
+    ),
+    LAW_LINEAR_CONSENSUS: (("consensus", WS_U), ("obstacle", WS_FO), ("reference", WS_VR)),
+    LAW_OLFATI_SABER: (("olfati-saber", WS_U),),
+}
+
 
 class CompiledParams(NamedTuple):
     """The paper protocol of one scenario as plain arrays and scalars.
@@ -174,6 +213,15 @@ class CompiledParams(NamedTuple):
     pairs="all"), ``hT[j, i] = h_ij`` with 1 on the diagonal, the adjacency in CSR form
     (``adj_ptr``, ``adj_idx``, ``adj_val``), obstacle constants, and the reference
     schedule (``ref_times`` empty for a constant ``ref_velocity[0]``).
+
+    The rivals' block: ``law`` (:data:`LAW_CODES`); ``has_coincide_event`` (two agents at
+    distance 0 end the run, as ``ClosedLoop.events`` for a law that can merge them);
+    linear consensus: its Laplacian ``lc_L`` (n, n), offsets ``lc_offsets`` (n, d) and
+    gains; Olfati-Saber: its constants ``os_k`` (:data:`formsim.backends.rivals.OS_CONSTANTS`)
+    and the γ-agent's start ``os_start`` (d,), velocity ``os_vel`` (K, d) at ``os_times``
+    (K,) (empty: constant ``os_vel[0]``) and the schedule's displacement tables ``os_tk``,
+    ``os_vk``, ``os_cum``, ``os_slope``
+    (:meth:`~formsim.protocols.paper.ReferenceVelocityTerm.displacement_knots`).
     """
 
     n: int
@@ -206,6 +254,23 @@ class CompiledParams(NamedTuple):
     obs_c: np.ndarray
     has_obstacle_event: bool
     has_agent_event: bool
+    # rivals (formsim.backends.rivals): the law code, and each rival's arrays and
+    # constants. Every field has one type for every law (numba compiles one signature):
+    # a law that does not use a field holds a zero-size array there.
+    law: int
+    has_coincide_event: bool
+    lc_L: np.ndarray
+    lc_offsets: np.ndarray
+    lc_kp: float
+    lc_kv: float
+    os_k: np.ndarray
+    os_start: np.ndarray
+    os_vel: np.ndarray
+    os_times: np.ndarray
+    os_tk: np.ndarray
+    os_vk: np.ndarray
+    os_cum: np.ndarray
+    os_slope: np.ndarray
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -216,18 +281,23 @@ def _f64(a, shape=None) -> np.ndarray:
 def params_from_scenario(scenario) -> CompiledParams:
     """:class:`CompiledParams` for ``scenario`` (the paper protocol, eq. 16).
 
+    The rivals ``linear-consensus`` and ``olfati-saber`` are compiled too
+    (:mod:`formsim.backends.rivals`); their constants are read from the numpy protocol
+    :func:`~formsim.protocols.build.build_protocol` makes, so that both paths use the
+    same numbers.
+
     Raises
     ------
     NotImplementedError
         For anything the compiled backend does not cover, so that the caller falls
-        back to numpy: a protocol other than plain ``paper`` (rivals, ``+cbf``),
-        actuator saturation, or a kernel other than ``log-inverse-square`` and
-        ``log-inverse`` (a :class:`~formsim.potentials.UserKernel`, say).
+        back to numpy: the ``+cbf`` filter, actuator saturation, or a kernel other than
+        ``log-inverse-square`` and ``log-inverse`` (a
+        :class:`~formsim.potentials.UserKernel`, say).
     """
     from ..model.potentials import KERNEL_CODES, KERNELS, get_kernel
 
     p = scenario.protocol
-    if p.name != "paper":
+    if p.name not in LAW_CODES:
         raise NotImplementedError(f"compiled backend: protocol {p.name!r} is not compiled")
     act = getattr(scenario, "actuator", None)
     if act is not None and act.u_max is not None:
@@ -280,6 +350,7 @@ def params_from_scenario(scenario) -> CompiledParams:
     else:
         gain, vref = 0.0, np.zeros((1, d))
     dmin = float(scenario.collision_distance)
+    rival = _rival_fields(scenario, n, d)
     return CompiledParams(
         n,
         d,
@@ -310,7 +381,57 @@ def params_from_scenario(scenario) -> CompiledParams:
         obs_c,
         m > 0,
         bool(dmin > 0 and n > 1),
+        *rival,
     )
+
+
+def _rival_fields(scenario, n: int, d: int) -> tuple:
+    """The ``# rivals`` fields of :class:`CompiledParams`, zero-size where unused."""
+    from ..protocols.build import build_protocol
+
+    p = scenario.protocol
+    law = LAW_CODES[p.base]
+    act = getattr(scenario, "actuator", None)
+    # ClosedLoop.can_merge: every law but the unsaturated, unfiltered paper protocol
+    can_merge = law != LAW_PAPER or p.cbf or (act is not None and act.u_max is not None)
+    coincide = bool(n > 1 and can_merge and not scenario.collision_distance > 0)
+    lc_L, lc_off, kp, kv = np.zeros((0, 0)), np.zeros((0, d)), 0.0, 0.0
+    os_k, start, vel, times = np.zeros(0), np.zeros(d), np.zeros((1, d)), np.zeros(0)
+    tk, vk, cum, slope = np.zeros(0), np.zeros((0, d)), np.zeros((0, d)), np.zeros((0, d))
+    if law == LAW_LINEAR_CONSENSUS:
+        term = build_protocol(scenario).terms[0]
+        lc_L, lc_off = _f64(term.laplacian, (n, n)), _f64(term.offsets, (n, d))
+        kp, kv = float(term.k_p), float(term.k_v)
+    elif law == LAW_OLFATI_SABER:
+        from .rivals import OS_CONSTANTS
+
+        term = build_protocol(scenario).terms[0]
+        consts = {
+            "eps": term.eps,
+            "a": term.a,
+            "b": term.b,
+            # phi's shift, as olfati_saber.phi computes it
+            "c": abs(term.a - term.b) / np.sqrt(4.0 * term.a * term.b),
+            "h_alpha": term.h_alpha,
+            "h_beta": term.h_beta,
+            "r_alpha": term.r_alpha,
+            "d_alpha": term.d_alpha,
+            "d_beta": term.d_beta,
+        }
+        for q, part in enumerate(("alpha", "beta", "gamma")):
+            consts[f"c1_{part}"], consts[f"c2_{part}"] = term.c1[q], term.c2[q]
+        os_k = _f64([consts[name] for name in OS_CONSTANTS])
+        leader = term.leader
+        start = _f64(leader.start, (d,))
+        ref = leader.reference
+        if ref is None:
+            vel = _f64(leader.velocity, (1, d))
+        elif ref.times is None:
+            vel = _f64(ref.velocity, (1, d))
+        else:
+            times, vel = _f64(ref.times), _f64(ref.velocity, (ref.times.size, d))
+            tk, vk, cum, slope = (_f64(table) for table in ref.displacement_knots())
+    return (law, coincide, lc_L, lc_off, kp, kv, os_k, start, vel, times, tk, vk, cum, slope)
 
 
 # ----------------------------------------------------------------------------------
@@ -562,8 +683,11 @@ def _prologue(t, y, X, Vr, p):
 
 
 def _workspace(p):
-    """Right-hand side scratch: ``X``, ``F``, ``Fv``, ``Fo``, ``Vr`` and ``S``."""
+    """Right-hand side scratch: ``X``, ``F``, ``Fv``, ``Fo``, ``Vr``, ``S``, ``U``, ``W``,
+    ``Lr`` (slots ``WS_*``; :data:`TERM_SLOTS` says where each term is). ``U`` and ``W``
+    are zero-size for the paper protocol, which does not use them."""
     n, d = p.n, p.d
+    nr = 0 if p.law == LAW_PAPER else n
     return (
         np.empty((d, n)),
         np.empty((d, n)),
@@ -571,13 +695,20 @@ def _workspace(p):
         np.empty((n, d)),
         np.empty((1, d)),
         np.empty((1, n)),
+        np.empty((nr, d)),
+        np.empty((nr, 4 * d)),
+        np.empty((2, d)),
     )
 
 
 @njit(**_HOT)
 def _rhs_ws(t, y, p, ws, out):
     """Serial fused right-hand side ``out = f(t, y)`` using workspace ``ws``."""
-    X, F, Fv, Fo, Vr, S = ws
+    if p.law != LAW_PAPER:  # the rival laws (backends/rivals.py)
+        _rivals._rival_prologue(t, y, p, ws)
+        _rivals._rival_block(0, p.n, y, p, ws, out)
+        return
+    X, F, Fv, Fo, Vr, S = ws[:6]
     _prologue(t, y, X, Vr, p)
     _formation_block(0, p.n, X, F, S, p)
     _local_block(0, p.n, y, F, Fv, Fo, Vr, out, p)
@@ -589,8 +720,15 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
 
     Each agent's sums run in the same order as in the serial kernel: same bits.
     """
-    X, F, Fv, Fo, Vr, S = ws
     n = p.n
+    if p.law != LAW_PAPER:  # the rival laws (backends/rivals.py)
+        _rivals._rival_prologue(t, y, p, ws)
+        cs = (n + nchunks - 1) // nchunks
+        for c in prange(nchunks):
+            i0 = min(n, c * cs)
+            _rivals._rival_block(i0, min(n, i0 + cs), y, p, ws, out)
+        return
+    X, F, Fv, Fo, Vr, S = ws[:6]
     _prologue(t, y, X, Vr, p)
     cs = (n + nchunks - 1) // nchunks
     for c in prange(nchunks):
@@ -880,7 +1018,8 @@ def _g(code, y, n, d, C, R, dmin):
     """Event functions of ``ClosedLoop.events``; NaN propagates like ``ndarray.min``.
 
     ``code`` 1: ``min_{i,k} ||x_i - O_k|| - r_k``; 2: ``min_{i<j} ||x_i - x_j|| - d_min``
-    (sqrt is monotone, so the root of the minimum equals the minimum of the roots).
+    (sqrt is monotone, so the root of the minimum equals the minimum of the roots);
+    ``EVENT_COINCIDE``: ``min_{i<j} ||x_i - x_j||^2``.
     ``C``, ``R``: obstacle centres and radii; ``dmin``: the collision distance.
     """
     if code == 1:
@@ -908,6 +1047,8 @@ def _g(code, y, n, d, C, R, dmin):
                 return s
             if s < best:
                 best = s
+    if code == EVENT_COINCIDE:
+        return best
     return np.sqrt(best) - dmin
 
 
@@ -1014,8 +1155,11 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
     only its midpoint (the reference re-evaluates the ends: the same values). numpy
     recurses; this walks the same tree on the explicit stack ``st``, ``sd``. ``left``:
     midpoints the step's budget still allows (the driver's ``budget[0]``). Returns
-    ``(found, left, capped)``; ``capped``: a midpoint was wanted past the budget.
+    ``(found, left, capped)``; ``capped``: a midpoint was wanted past the budget. The
+    coincidence event has no rate bound: nothing is scanned, as in the reference.
     """
+    if code == EVENT_COINCIDE:
+        return False, left, False
     st[0, 0], st[0, 1], st[0, 2], st[0, 3], st[0, 4], st[0, 5] = ta, ga, ra, tb, gb, rb
     sd[0] = 0
     sp = 1
@@ -1225,13 +1369,17 @@ def _solve_core(
     m = y0.size
     n, d = p.n, p.d
     nst = 6 if method == 1 else 4
-    ws = (
+    nr = 0 if p.law == LAW_PAPER else n
+    ws = (  # as _workspace
         np.empty((d, n)),
         np.empty((d, n)),
         np.empty((n, d)),
         np.empty((n, d)),
         np.empty((1, d)),
         np.empty((1, n)),
+        np.empty((nr, d)),
+        np.empty((nr, 4 * d)),
+        np.empty((2, d)),
     )
     mats = (np.zeros((nst + 1, m)), np.zeros((nst, m)), np.zeros((4, m)), np.empty((96, 6)))
     vecs = (
@@ -1332,7 +1480,9 @@ def _run(
     rec_t = 0.0
     chord = 0
     code_obs = 1 if p.has_obstacle_event else 0
-    code_agt = 2 if p.has_agent_event else 0
+    code_agt = EVENT_AGENTS if p.has_agent_event else 0
+    if p.has_coincide_event:
+        code_agt = EVENT_COINCIDE
     g_obs = _g(code_obs, y0, n, d, p.centers, p.radius, p.collision_distance) if code_obs else 0.0
     g_agt = _g(code_agt, y0, n, d, p.centers, p.radius, p.collision_distance) if code_agt else 0.0
     _fun(t0, y, p, ws, f, nch, nf)
@@ -1662,6 +1812,8 @@ def _message(scenario, ii, ff, max_steps: int) -> str:
         fields = {"t": t, "agent": a, "obstacle": b, "radius": radius}
     elif outcome is Outcome.EVENT_AGENTS:
         fields = {"t": t, "i": a, "j": b, "distance": scenario.collision_distance}
+    elif outcome is Outcome.EVENT_COINCIDE:
+        fields = {"t": t, "i": a, "j": b}
     message = outcome.message(max_steps=max_steps, **fields)
     if outcome.status == "event" and ii[I_CHORD]:
         message += CHORD_NOTE
@@ -1675,7 +1827,7 @@ def _solution(scenario, t_eval, ys, ii, ff, evy, max_steps):
     status = int(ii[I_STATUS])
     message = _message(scenario, ii, ff, max_steps)
     record = None
-    if status in (EVENT_OBSTACLE, EVENT_AGENTS):
+    if status in (EVENT_OBSTACLE, EVENT_AGENTS, EVENT_COINCIDE):
         name = "obstacle" if status == EVENT_OBSTACLE else "agents"
         record = EventRecord(name, float(ff[F_EVT]), np.array(evy, copy=True), message)
     name = STATUS_NAMES[status]
@@ -1896,8 +2048,8 @@ class BatchSolution:
     t_final : (B,)
         The event time, else the time of the last stored sample.
     status : (B,) int
-        Driver codes: 0 ok, 1 obstacle event, 2 agent event, >= 3 failed
-        (:data:`STATUS_NAMES`).
+        Driver codes: 0 ok, 1 obstacle event, 2 agent event, 11 agents coincide, 3 to 9
+        failed (:data:`STATUS_NAMES`).
     status_name, message : tuple of str
         As :attr:`Solution.status` and :attr:`Solution.message`.
     event_t, event_y : (B,), (B, m)
@@ -1999,7 +2151,7 @@ def solve_batch_compiled(
     _raise_if_interrupted(ii[:, I_STATUS])
     status = ii[:, I_STATUS].copy()
     n_out = ii[:, I_NOUT].copy()
-    is_event = (status == EVENT_OBSTACLE) | (status == EVENT_AGENTS)
+    is_event = np.isin(status, (EVENT_OBSTACLE, EVENT_AGENTS, EVENT_COINCIDE))
     y_final = np.where(is_event[:, None], evy, ylast)
     t_final = np.where(is_event, ff[:, F_EVT], t_eval[np.maximum(n_out - 1, 0)])
     names, messages = [], []
@@ -2037,3 +2189,8 @@ def solve_batch_compiled(
 
 # Every cached kernel above is keyed on all the compiled sources (backends._cache).
 stamp(globals())
+
+# The rival laws, called by _rhs_ws and _rhs_ws_par. Imported last: rivals.py reads this
+# module's scalar laws and constants, and numba looks the module attribute up only when
+# it compiles.
+from . import rivals as _rivals  # noqa: E402

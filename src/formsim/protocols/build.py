@@ -14,7 +14,7 @@ from ..model.potentials import get_kernel
 from .base import Protocol, SumProtocol
 from .filters import CBFFilter, Saturated, default_d_min
 from .linear_consensus import LinearConsensusTerm
-from .olfati_saber import OlfatiSaberTerm
+from .olfati_saber import GammaAgent, OlfatiSaberTerm
 from .paper import (
     FormationTerm,
     ObstacleAvoidanceTerm,
@@ -117,18 +117,9 @@ def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
     if d is None:  # the lattice spacing: the formation's nearest-neighbour distance
         h = scenario.formation.distances
         d = float(h[h > 0].min()) if scenario.n > 1 else 1.0
-    c0 = scenario.positions.mean(axis=0)
-    ref = paper.reference
-    v0 = scenario.velocities.mean(axis=0)
-
-    def leader(t):
-        # γ-agent: starts at the initial centroid and moves with v_ref(t) (or the mean
-        # initial velocity when the scenario has no reference).
-        t = np.asarray(t, dtype=float)
-        if ref is None:
-            return c0 + t[..., None] * v0, np.broadcast_to(v0, t.shape + v0.shape)
-        return c0 + ref.reference_displacement(t), ref.reference_velocity(t)
-
+    leader = GammaAgent(
+        scenario.positions.mean(axis=0), scenario.velocities.mean(axis=0), paper.reference
+    )
     return OlfatiSaberTerm(d, paper.obstacle.field, leader, **opts)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from ..model.obstacles import ObstacleField
 from .base import Term
 
-__all__ = ["sigma_norm", "sigma_grad", "bump", "phi", "OlfatiSaberTerm"]
+__all__ = ["sigma_norm", "sigma_grad", "bump", "phi", "GammaAgent", "OlfatiSaberTerm"]
 
 
 def sigma_norm(z, eps: float):
@@ -52,6 +52,34 @@ def phi(z, a: float, b: float):
     """``φ(z) = ½[(a+b) σ1(z+c) + (a−b)]``, ``c = |a−b|/sqrt(4ab)`` (eq. 15)."""
     c = abs(a - b) / np.sqrt(4.0 * a * b)
     return 0.5 * ((a + b) * _sigma1(z + c) + (a - b))
+
+
+class GammaAgent:
+    """The γ-agent (virtual leader) ``t -> (q_r(t), p_r(t))`` of a scenario.
+
+    It starts at ``start`` (the initial centroid) and moves with ``v_ref(t)`` of
+    ``reference`` (a :class:`~formsim.protocols.paper.ReferenceVelocityTerm`), or with the
+    constant ``velocity`` (the mean initial velocity) when the scenario has none.
+
+    Parameters
+    ----------
+    start, velocity
+        ``(d,)``, in m and m/s.
+    reference
+        The scenario's reference term, or ``None``.
+    """
+
+    def __init__(self, start: np.ndarray, velocity: np.ndarray, reference=None):
+        self.start, self.velocity, self.reference = start, velocity, reference
+
+    def __call__(self, t):
+        """``(q_r, p_r)``, each of shape ``t.shape + (d,)``."""
+        t = np.asarray(t, dtype=float)
+        c0, ref = self.start, self.reference
+        if ref is None:
+            v0 = self.velocity
+            return c0 + t[..., None] * v0, np.broadcast_to(v0, t.shape + v0.shape)
+        return c0 + ref.reference_displacement(t), ref.reference_velocity(t)
 
 
 class OlfatiSaberTerm(Term):

@@ -180,19 +180,29 @@ class ReferenceVelocityTerm(Term):
         t = np.asarray(t, dtype=float)
         if self.times is None:
             return t[..., None] * self.velocity
+        tk, vk, cum, slope = self.displacement_knots()
+        k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
+        tau = (t - tk[k])[..., None]
+        out = cum[k] + vk[k] * tau + 0.5 * slope[k] * tau**2
+        before = (t < tk[0])[..., None]
+        return np.where(before, t[..., None] * vk[0], out)
+
+    def displacement_knots(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The schedule's tables for :meth:`reference_displacement` (``times`` given).
+
+        Returns knot times ``tk`` ``(K',)`` (``t = 0`` prepended when the first knot is
+        later: ``v_ref`` is constant before it), their velocities ``vk``, the integral
+        ``cum`` of ``v_ref`` up to each knot and the slope of ``v_ref`` after it, each
+        ``(K', d)``. The compiled backends read the same tables.
+        """
         tk, vk = self.times, self.velocity
-        # Knots with t = 0 prepended (v_ref is constant before the first knot).
         if tk[0] > 0:
             tk, vk = np.concatenate([[0.0], tk]), np.vstack([vk[:1], vk])
         seg = np.diff(tk)[:, None] * 0.5 * (vk[1:] + vk[:-1])
         cum = np.vstack([np.zeros((1, vk.shape[1])), np.cumsum(seg, axis=0)])
-        k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
-        tau = (t - tk[k])[..., None]
         slope = np.zeros_like(vk)
         slope[:-1] = np.diff(vk, axis=0) / np.diff(tk)[:, None]
-        out = cum[k] + vk[k] * tau + 0.5 * slope[k] * tau**2
-        before = (t < tk[0])[..., None]
-        return np.where(before, t[..., None] * vk[0], out)
+        return tk, vk, cum, slope
 
     def __call__(self, x, v, t=0.0):
         vref = self.reference_velocity(t)[..., None, :]
