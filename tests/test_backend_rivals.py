@@ -452,3 +452,16 @@ def test_scalar_obstacle_potential_twin():
     np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
     fin = np.isfinite(want)
     _close(got[fin], want[fin])
+
+
+@pytest.mark.parametrize("name", RIVALS)
+def test_batch_equals_single_runs_bit_for_bit(name):
+    sc = _crossing(name)
+    rng = np.random.default_rng(2)
+    Y0 = _state(sc) + 0.2 * rng.standard_normal((3, 16))
+    t_eval = output_grid(3.0, 0.01)
+    full = C.solve_batch_compiled(sc, t_eval, Y0, "dopri5", dt=0.01, keep_every=1)
+    for b in range(len(Y0)):
+        one = C.solve_compiled(sc, t_eval, Y0[b], "dopri5", dt=0.01)
+        np.testing.assert_array_equal(full.solution(b).y, one.y)
+        assert full.solution(b).nfev == one.nfev
