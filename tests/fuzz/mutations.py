@@ -406,9 +406,10 @@ def huge_size(data: dict, rng, ctx) -> _Mut:
         keys = ("agents.count", "graph.kind")
         detail = f"agents.count = {n}, graph.kind = {graph!r}"
         if variant.endswith("numpy"):
-            data.setdefault("protocol", {})["name"] = "linear-consensus"
-            keys += ("protocol.name",)
-            detail += ", protocol.name = 'linear-consensus' (numpy path)"
+            # scipy's solvers run on the numpy path only (every protocol is compiled)
+            time["method"] = "scipy:RK45"
+            keys += ("time.method",)
+            detail += ", time.method = 'scipy:RK45' (numpy path)"
     elif variant == "dt-1e-9":
         time["dt"] = 1e-9
         keys, detail = ("time.dt",), "time.dt = 1e-9"

@@ -14,6 +14,11 @@ Each law is one scalar ``@njit`` function that every loop calls: the formation k
 twins of :mod:`formsim.model.potentials`. Run outcomes and their messages come from
 :class:`formsim.integrate.outcomes.Outcome`.
 
+The rival laws (``linear-consensus``, ``olfati-saber``) live in
+:mod:`formsim.backends.rivals`: the right-hand side branches on the integer law code
+``CompiledParams.law`` (:data:`LAW_CODES`) at run time, so one compiled loop serves every
+law; :data:`TERM_SLOTS` says in which workspace slot each law leaves each of its terms.
+
 Layout and summation order
 --------------------------
 The flat state is ``y = [x.ravel(), v.ravel()]`` as in :class:`formsim.dynamics.ClosedLoop`.
