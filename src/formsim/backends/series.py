@@ -38,6 +38,8 @@ def supported(scenario) -> bool:
     with or without its reference term, no saturation or CBF filter, a built-in kernel)."""
     from . import compiled_supported
 
+    if scenario.protocol.name != "paper" or scenario.actuator.u_max is not None:
+        return False  # rivals, saturation, CBF: the numpy series for now
     why = compiled_supported(scenario)
     return why is None or why.startswith("method")
 
