@@ -149,12 +149,30 @@ def test_rivals_are_compiled_and_auto_picks_numba():
         assert select_backend(sc, "auto") == "numba"
         assert C.params_from_scenario(sc).law == C.LAW_CODES[name]
         assert "filter" in compiled_supported(sc.replace_protocol(f"{name}+cbf"))
+    # A saturated rival is compiled too: the law, then the saturation post-pass.
     sat = load_scenario("saturated-crossing").replace_protocol("olfati-saber")
-    assert compiled_supported(sat) == "actuator saturation"
-    with pytest.raises(NotImplementedError):
-        C.params_from_scenario(sat)
+    assert compiled_supported(sat) is None
+    p = C.params_from_scenario(sat)
+    assert p.law == C.LAW_CODES["olfati-saber"] and p.sat_mode != 0
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(_crossing("linear-consensus").replace_protocol("paper+cbf"))
+
+
+def test_a_saturated_rival_compiled_equals_numpy():
+    # Fixed steps: the kinks of the saturation cannot shift an adaptive step sequence.
+    over = {"time.t_final": 4.0, "time.method": "rk4", "time.dt": 0.01}
+    sc = load_scenario("saturated-crossing", overrides=over)
+    for name in RIVALS:
+        run = sc.replace_protocol(name)
+        a = simulate(run, backend="numba")
+        b = simulate(run, backend="numpy")
+        assert a.stats["backend"] == "numba" and a.status == b.status
+        # The saturation bites: the nominal input exceeds u_max, the applied one does not.
+        assert np.linalg.norm(b.u_nominal, axis=-1).max() > sc.actuator.u_max
+        assert np.linalg.norm(a.u, axis=-1).max() <= sc.actuator.u_max * (1 + 1e-12)
+        scale = max(1.0, float(np.abs(b.x).max()))
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-10 * max(1.0, np.abs(b.u).max()))
 
 
 def test_paper_params_keep_the_rival_fields_empty():

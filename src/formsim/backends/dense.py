@@ -303,9 +303,9 @@ def params_from_scenario(scenario) -> CompiledParams:
     With actuator saturation (``sat_mode``, ``u_max``) and a named kernel (its code) or a
     :class:`~formsim.model.potentials.UserKernel` (code ``filters.USER_KERNEL``, its
     compiled ``ds`` in ``user_ds``). The rivals ``linear-consensus`` and ``olfati-saber``
-    are compiled too (:mod:`formsim.backends.rivals`); their constants are read from the numpy protocol
-    :func:`~formsim.protocols.build.build_protocol` makes, so that both paths use the
-    same numbers.
+    are compiled too (:mod:`formsim.backends.rivals`); their constants are read from the
+    numpy protocol :func:`~formsim.protocols.build.build_protocol` makes, so that both
+    paths use the same numbers.
 
     Raises
     ------
