@@ -215,6 +215,71 @@ def _fail(x, status):
 
 
 @njit(**_JIT)
+def _start(H, q, x, Jt, R, d):
+    """``Jt = L⁻¹`` for ``H = L Lᵀ``, ``R = 0`` and the unconstrained minimum ``x = -H⁻¹q``;
+    False if ``H`` is not positive definite. A diagonal ``H`` (both of the CBF filter's
+    QPs) skips the ``O(nv³)`` factorisation."""
+    nv = q.size
+    diagonal = True
+    for i in range(nv):
+        for j in range(i):
+            if H[i, j] != 0.0:
+                diagonal = False
+    if diagonal:
+        for i in range(nv):
+            if not H[i, i] > 0.0:  # also catches NaN
+                return False
+            for j in range(nv):
+                Jt[i, j] = 0.0
+                R[i, j] = 0.0
+            Jt[i, i] = 1.0 / math.sqrt(H[i, i])
+            x[i] = -(Jt[i, i] * (Jt[i, i] * q[i]))
+        return True
+    # Cholesky H = L Lᵀ (L in Jt's storage), then L⁻¹ (in R's): Jt = Jᵀ = L⁻¹.
+    for j in range(nv):
+        s = H[j, j]
+        for k in range(j):
+            s -= Jt[j, k] * Jt[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        ljj = math.sqrt(s)
+        Jt[j, j] = ljj
+        for i in range(j + 1, nv):
+            s = H[i, j]
+            for k in range(j):
+                s -= Jt[i, k] * Jt[j, k]
+            Jt[i, j] = s / ljj
+    for c in range(nv):
+        for i in range(c):
+            R[i, c] = 0.0
+        R[c, c] = 1.0 / Jt[c, c]
+        for i in range(c + 1, nv):
+            s = 0.0
+            for k in range(c, i):
+                s -= Jt[i, k] * R[k, c]
+            R[i, c] = s / Jt[i, i]
+    for i in range(nv):
+        for j in range(nv):
+            Jt[i, j] = R[i, j] if j <= i else 0.0
+    for i in range(nv):
+        for j in range(nv):
+            R[i, j] = 0.0
+
+    # Unconstrained minimum x = -J Jᵀ q.
+    for j in range(nv):
+        s = 0.0
+        for i in range(j + 1):
+            s += Jt[j, i] * q[i]
+        d[j] = s
+    for i in range(nv):
+        x[i] = 0.0
+    for j in range(nv):
+        for i in range(j + 1):
+            x[i] -= Jt[j, i] * d[j]
+    return True
+
+
+@njit(**_JIT)
 def qp_solve(H, q, G, h, x, work, iwork):
     """Solve ``min ½ xᵀHx + qᵀx`` subject to ``G x <= h`` exactly (Goldfarb-Idnani).
 
@@ -276,47 +341,8 @@ def qp_solve(H, q, G, h, x, work, iwork):
         nrm[i] = math.sqrt(s)
         flag[i] = 0
 
-    # Cholesky H = L Lᵀ (L in Jt's storage), then L⁻¹ (in R's): Jt = Jᵀ = L⁻¹.
-    for j in range(nv):
-        s = H[j, j]
-        for k in range(j):
-            s -= Jt[j, k] * Jt[j, k]
-        if not s > 0.0:  # also catches NaN
-            return _fail(x, QP_NOT_PD)
-        ljj = math.sqrt(s)
-        Jt[j, j] = ljj
-        for i in range(j + 1, nv):
-            s = H[i, j]
-            for k in range(j):
-                s -= Jt[i, k] * Jt[j, k]
-            Jt[i, j] = s / ljj
-    for c in range(nv):
-        for i in range(c):
-            R[i, c] = 0.0
-        R[c, c] = 1.0 / Jt[c, c]
-        for i in range(c + 1, nv):
-            s = 0.0
-            for k in range(c, i):
-                s -= Jt[i, k] * R[k, c]
-            R[i, c] = s / Jt[i, i]
-    for i in range(nv):
-        for j in range(nv):
-            Jt[i, j] = R[i, j] if j <= i else 0.0
-    for i in range(nv):
-        for j in range(nv):
-            R[i, j] = 0.0
-
-    # Unconstrained minimum x = -J Jᵀ q.
-    for j in range(nv):
-        s = 0.0
-        for i in range(j + 1):
-            s += Jt[j, i] * q[i]
-        d[j] = s
-    for i in range(nv):
-        x[i] = 0.0
-    for j in range(nv):
-        for i in range(j + 1):
-            x[i] -= Jt[j, i] * d[j]
+    if not _start(H, q, x, Jt, R, d):
+        return _fail(x, QP_NOT_PD)
     for i in range(nv + 1):
         u[i] = 0.0
 
