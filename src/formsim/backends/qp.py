@@ -136,8 +136,8 @@ DEPENDENT_TOL = 10 * _EPS
 @njit(**_JIT)
 def qp_work_size(nv, m):
     """Sizes ``(n_float, n_int)`` of the work arrays :func:`qp_solve` needs for ``nv``
-    variables and ``m`` constraints: ``2 nv² + 4 nv + 1 + m`` floats, ``nv + m`` integers."""
-    return 2 * nv * nv + 4 * nv + 1 + m, nv + m
+    variables and ``m`` constraints: ``2 nv² + 4 nv + 1 + m`` floats, ``2 nv + m`` integers."""
+    return 2 * nv * nv + 4 * nv + 1 + m, 2 * nv + m
 
 
 @njit(**_JIT)
@@ -331,6 +331,7 @@ def qp_solve(H, q, G, h, x, work, iwork):
     nrm = work[o : o + m]
     active = iwork[:nv]
     flag = iwork[nv : nv + m]
+    cols = iwork[nv + m : 2 * nv + m]
 
     for i in range(m):
         s = 0.0
@@ -385,10 +386,15 @@ def qp_solve(H, q, G, h, x, work, iwork):
                 return _fail(x, QP_MAX_ITER)
             dd = 0.0
             dd2 = 0.0
+            nz = 0  # G's rows are sparse (the CBF filter's have at most 2 d + 1 entries)
+            for i in range(nv):
+                if G[p, i] != 0.0:
+                    cols[nz] = i
+                    nz += 1
             for j in range(nv):
                 s = 0.0
-                for i in range(nv):
-                    s -= Jt[j, i] * G[p, i]
+                for a in range(nz):
+                    s -= Jt[j, cols[a]] * G[p, cols[a]]
                 d[j] = s
                 dd += s * s
                 if j >= nact:
