@@ -151,3 +151,16 @@ def test_batch_final_is_bit_identical_to_looped_simulate():
             else:
                 want = np.array(np.nan if value is None else value, dtype=float)
                 np.testing.assert_array_equal(batch.metrics[key][k], want, err_msg=key)
+
+
+def test_the_in_kernel_workspace_is_the_engine_workspace():
+    """series._new_workspace must build what dense._workspace builds (slots, shapes,
+    dtypes) for every law, or the shared right-hand side does not type."""
+    from formsim.backends import dense
+    from formsim.backends.series import _new_workspace
+
+    for name in ("paper", "linear-consensus", "olfati-saber"):
+        sc = load_scenario("saturated-crossing").replace_protocol(name)
+        p = dense.params_from_scenario(sc)
+        want, got = dense._workspace(p), _new_workspace(p)
+        assert [(a.shape, a.dtype) for a in got] == [(a.shape, a.dtype) for a in want]

@@ -24,12 +24,12 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from .dense import _HOT, _JIT, params_from_scenario
+from .dense import _HOT, _JIT, LAW_PAPER, params_from_scenario
 from .dense import _rhs_ws as _rhs
 
 __all__ = ["supported", "term_names", "series_compiled", "batch_series"]
 
-# Workspace slots of dense._rhs_ws (see dense._workspace): X, F, Fv, Fo, Vr, S.
+# Workspace slots of dense._rhs_ws (see dense._workspace): X, F, Fv, Fo, Vr, S, ...
 _X, _F, _FV, _FO, _VR = 0, 1, 2, 3, 4
 
 
@@ -51,8 +51,11 @@ def term_names(scenario) -> tuple[str, ...]:
 
 
 @njit(**_JIT)
-def _new_workspace(n, d):
-    """As :func:`formsim.backends.dense._workspace`, inside compiled code (one per thread)."""
+def _new_workspace(p):
+    """As :func:`formsim.backends.dense._workspace`, inside compiled code (one per thread):
+    the same slots, shapes and types (``tests/test_series.py`` checks)."""
+    n, d = p.n, p.d
+    nr = 0 if p.law == LAW_PAPER else n
     return (
         np.empty((d, n)),
         np.empty((d, n)),
@@ -60,6 +63,9 @@ def _new_workspace(n, d):
         np.empty((n, d)),
         np.empty((1, d)),
         np.empty((1, n)),
+        np.empty((nr, d)),
+        np.empty((nr, 4 * d)),
+        np.empty((2, d)),
     )
 
 
@@ -283,7 +289,7 @@ def _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, k
 @njit(**_JIT)
 def _series_serial(t, Y, p, terms, unom, scal, clear, inside):
     """Every sample of one run, in one thread."""
-    ws = _new_workspace(p.n, p.d)
+    ws = _new_workspace(p)
     out = np.empty(Y.shape[1])
     mean = np.empty(p.d)
     _samples(0, t.size, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
@@ -297,7 +303,7 @@ def _series_par(t, Y, p, terms, unom, scal, clear, inside, nchunks):
     for c in prange(nchunks):
         lo = min(T, c * cs)
         hi = min(T, lo + cs)
-        ws = _new_workspace(p.n, p.d)
+        ws = _new_workspace(p)
         out = np.empty(Y.shape[1])
         mean = np.empty(p.d)
         _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
@@ -308,7 +314,7 @@ def _series_batch(t, Y, n_out, p, nterm, scal, clear, inside):
     """Runs ``b`` of trajectories ``Y[b]`` (``n_out[b]`` samples), ``prange`` over runs;
     the terms and ``u`` go to per-run scratch (not kept)."""
     for b in prange(Y.shape[0]):
-        ws = _new_workspace(p.n, p.d)
+        ws = _new_workspace(p)
         out = np.empty(Y.shape[2])
         terms = np.empty((nterm, 1, p.n, p.d))
         unom = np.empty((1, p.n, p.d))
