@@ -277,3 +277,75 @@ def test_cli_run_writes_bounded_outputs(tmp_path):
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) - 1 == 200 * 11  # the seeded 200-agent sample at the 11 samples
     assert {p.name for p in out.iterdir()} >= {"paths.png", "errors.png", "trajectory.npz"}
+
+
+# -- the series of a sparse run: compiled pass, numpy twin, dense protocol ------------------
+
+
+def _close(got, want):
+    """1e-10 relative to the largest magnitude of ``want`` (the terms reach 1e5 m/s² near
+    an obstacle, where one ulp is 1e-11)."""
+    want = np.asarray(want)
+    scale = max(1.0, float(np.abs(want).max())) if want.size else 1.0
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * scale)
+
+
+def test_sparse_series_compiled_matches_numpy_twin(scaled_run):
+    from formsim.backends.sparse_run import sparse_lyapunov, swarm_of
+    from formsim.backends.sparse_series import sample_compiled, sample_numpy
+
+    r, sc = scaled_run, scaled_run.scenario
+    swarm = swarm_of(sc)
+    got, want = sample_compiled(swarm, r.x, r.v), sample_numpy(swarm, r.x, r.v)
+    for a, b in zip(got, want, strict=True):
+        _close(a, b)
+    _close(got[2][:, 0], sparse_lyapunov(sc, r.x, r.v))
+    # u is the engine's own dv/dt, bit for bit
+    st, out = swarm.stepper(), np.empty(swarm.state_size)
+    st.rhs(swarm.pack(r.x[-1], r.v[-1]), out)
+    assert np.array_equal(out[swarm.n * swarm.dim :].reshape(r.x[-1].shape), got[1][-1])
+
+
+def test_sparse_series_terms_match_the_dense_protocol():
+    # Below the threshold the same generators give a dense scenario: its protocol's terms,
+    # V and dV/dt are the numpy reference of the compiled sparse pass on the same graph.
+    from formsim.backends.sparse import SparseSwarm
+    from formsim.backends.sparse_series import TERMS, sample_compiled
+    from formsim.dynamics import ClosedLoop
+    from formsim.metrics import series_numpy
+
+    over = {**SCALED, "agents.count": 300, "obstacles[0].count": 8}
+    over["obstacles[0].region"] = [[-17.0, -17.0], [17.0, 17.0]]
+    over["time.t_final"] = 0.1
+    dense = fs.load_scenario("swarm-100k", over)
+    assert not dense.sparse
+    r = fs.simulate(dense, backend="numpy")
+    assert r.status == "ok" and r.metrics["claims"]["C4"]["tested"]  # obstacles are met
+    terms, u, scal = sample_compiled(SparseSwarm.from_scenario(dense), r.x, r.v)
+    ref = series_numpy(dense, ClosedLoop(dense).protocol, r.t, r.x, r.v, filtered=False)
+    for k, name in enumerate(TERMS):
+        _close(terms[k], ref.u_terms[name])
+    _close(u, ref.u)
+    _close(scal[:, 0], ref.lyapunov)
+    _close(scal[:, 1], ref.lyapunov_rate)
+    _close(scal[:, 3], ref.velocity_disagreement)
+    _close(scal[:, 4], ref.control_norm2)
+    _close(scal[:, 5], ref.max_control)
+    assert np.array_equal(scal[:, 6] != 0, ref.inside_zone)
+
+
+def test_sparse_result_holds_the_terms(scaled_run):
+    r, sc = scaled_run, scaled_run.scenario
+    assert set(r.u_terms) == {"formation", "velocity", "obstacle"}
+    _close(sum(r.u_terms.values()), r.u)
+    from scipy.spatial.distance import pdist
+
+    from formsim.backends.sparse_run import nearest_distances
+
+    dmin, clear = nearest_distances(sc, r.x[-1:])
+    assert dmin[0] == pdist(r.x[-1]).min()
+    centers = np.array([o.center for o in sc.obstacles])
+    radius = np.array([o.radius for o in sc.obstacles])
+    want = np.linalg.norm(r.x[-1][:, None] - centers, axis=-1).min(axis=0) - radius
+    _close(clear[0], want)
+    assert "over the graph's edges" in r.metrics["claims"]["C1"]["note"]

@@ -55,7 +55,10 @@ class Metric:
 #: the one table that commands, figures and tests read names, units and labels from.
 METRICS: dict[str, Metric] = {
     "formation_error": Metric(
-        "m", "final formation error", "max over pairs of | ||x_i - x_j|| - h_ij | at the end"
+        "m",
+        "final formation error",
+        "max over pairs (over the graph's edges if stored sparsely) of | ||x_i - x_j|| - h_ij | "
+        "at the end",
     ),
     "velocity_disagreement": Metric(
         "m/s", "final velocity disagreement", "max over agents of ||v_i - mean v|| at the end"
@@ -225,7 +228,8 @@ class Series:
         and obstacle terms, evaluated beside the rival's. ``None`` where not computed
         (:func:`compute_metrics` from bare arrays, or a protocol without the paper's ``V``).
     formation_error : ndarray, shape (T,)
-        ``max_{i,j} | ||x_i - x_j|| - h_ij |`` (m).
+        ``max_{i,j} | ||x_i - x_j|| - h_ij |`` (m); for a scenario stored sparsely the max
+        over the graph's edges (the pairs its formation law sums over).
     velocity_disagreement : ndarray, shape (T,)
         ``max_i ||v_i - mean_j v_j||`` (m/s).
     min_pair_distance : ndarray, shape (T,)
@@ -385,6 +389,7 @@ def metrics_from_series(
     event=None,
     extrema=None,
     overflowed: list | None = None,
+    event_minima: tuple | None = None,
 ) -> dict:
     """All metrics of one run, and the claims C1-C5, from its :class:`Series`.
 
@@ -407,6 +412,14 @@ def metrics_from_series(
         ``Solution.extrema``): ``min_agent_distance``, ``min_obstacle_clearance`` and C3
         use them (the event state still counts, and a located obstacle contact is 0);
         without, the minima over the samples.
+    event_minima : (float, ndarray of shape (m,)), optional
+        The minimum pair distance and each obstacle's clearance at the event state, if
+        the caller has them (the sparse path, from cKDTree); without, they are computed
+        here over all pairs (``O(n²)``: fine for dense scenarios only).
+
+    The formation error is the series' own: over all pairs for a dense scenario, over the
+    graph's edges for one stored sparsely (:attr:`Scenario.sparse`), which the claims'
+    notes say.
 
     Returns
     -------
@@ -417,7 +430,7 @@ def metrics_from_series(
     """
     with np.errstate(over="ignore", invalid="ignore"):  # overflows become None below
         metrics, clear, inside_zone, max_inc = _raw_metrics(
-            scenario, t, series, status, event, extrema
+            scenario, t, series, status, event, extrema, event_minima
         )
     ef, ev = series.formation_error, series.velocity_disagreement
     hit_obstacle = event is not None and event.obstacle is not None
@@ -457,7 +470,7 @@ def compute_metrics(
     return metrics_from_series(scenario, t, series, status, event, overflowed=overflowed)
 
 
-def _raw_metrics(scenario, t, series: Series, status, event, extrema):
+def _raw_metrics(scenario, t, series: Series, status, event, extrema, event_minima=None):
     """The metrics as computed, overflows (inf, NaN) included; see :func:`metrics_from_series`."""
     ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
     ef, ev = series.formation_error, series.velocity_disagreement
@@ -480,11 +493,16 @@ def _raw_metrics(scenario, t, series: Series, status, event, extrema):
     else:
         dmin = float(series.min_pair_distance.min())
     if event is not None:  # the event's state counts too
-        xe = event.x[None]
-        for k, ob in enumerate(scenario.obstacles):
-            clear[k] = min(clear[k], float(ob.clearance(xe).min()))
+        if event_minima is not None:
+            d_event, c_event = (np.asarray(a, dtype=float).reshape(-1) for a in event_minima)
+        else:
+            xe = event.x[None]
+            c_event = [float(ob.clearance(xe).min()) for ob in scenario.obstacles]
+            d_event = min_pair_distance_series(xe) if dmin is not None else None
+        for k in range(n_obs):
+            clear[k] = min(clear[k], float(c_event[k]))
         if dmin is not None:
-            dmin = min(dmin, float(min_pair_distance_series(xe)[0]))
+            dmin = min(dmin, float(d_event[0]))
         if event.obstacle is not None:
             clear[event.obstacle] = 0.0  # the located contact, δ = r up to root-finding error
 
@@ -510,10 +528,12 @@ def _raw_metrics(scenario, t, series: Series, status, event, extrema):
 def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstacle) -> dict:
     ftol, vtol = sc.formation_tolerance, sc.velocity_tolerance
     ended = "" if status == "ok" else f" (run ended early: {status})"
+    # A scenario stored sparsely measures the formation error over the graph's edges.
+    over = " over the graph's edges" if getattr(sc, "sparse", False) else ""
     c1 = _claim(
         status == "ok" and ef[-1] < ftol,
         ef[-1],
-        f"final max |‖x_i-x_j‖ - h_ij| vs tolerance {ftol:g} m{ended}",
+        f"final max{over} |‖x_i-x_j‖ - h_ij| vs tolerance {ftol:g} m{ended}",
     )
     c2 = _claim(
         status == "ok" and ev[-1] < vtol,
@@ -546,7 +566,7 @@ def _claims(sc, t, ef, ev, clear, inside_zone, lyap, max_inc, status, hit_obstac
             c4 = _claim(
                 status == "ok" and ef[-1] < ftol,
                 ef[-1],
-                f"final formation error after the last agent left the detection zones "
+                f"final formation error{over} after the last agent left the detection zones "
                 f"at t={t[k_exit + 1]:.3f} s, vs tolerance {ftol:g} m{ended}",
             )
     tol_v = 1e-6 * max(1.0, abs(float(lyap[0])))

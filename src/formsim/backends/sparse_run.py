@@ -7,14 +7,17 @@ run into a normal :class:`~formsim.results.Result`, with nothing of size ``n x n
 
 * **thinned samples**: every :func:`~formsim.scenario.budget.stored_every`-th step is
   stored (and the last), so that ``x``, ``v``, ``u`` hold at most
-  :data:`~formsim.scenario.budget.STORED_FLOATS_MAX` floats; the engine still checks every
-  step for contact and divergence;
-* ``u`` at the stored samples is the engine's right-hand side (``dv/dt``); the split into
-  terms is not stored (``u_terms`` is empty);
-* ``V`` of eq. (17) with the formation potential on the graph's edges (docs/equations.md §9);
-* the metrics of :func:`sparse_metrics`: those of :func:`formsim.metrics.compute_metrics`
-  with the formation error over the graph's edges (the pairs the law sums over) and the
-  distances from ``scipy.spatial.cKDTree`` at the stored samples.
+  :data:`~formsim.scenario.budget.STORED_FLOATS_MAX` floats (and the three terms as many
+  again); the engine still checks every step for contact and divergence;
+* a :class:`formsim.metrics.Series` of the stored samples (:func:`sparse_series`): the
+  terms, ``u`` (the engine's ``dv/dt``), ``V`` of eq. (17) with the formation potential on
+  the graph's edges, ``dV/dt`` and the formation error over the edges, from one compiled
+  pass per sample over the CSR graph and the obstacle cell list
+  (:mod:`formsim.backends.sparse_series`); the minimum pair distance and the clearances
+  from a ``scipy.spatial.cKDTree`` of the agents per sample (:func:`nearest_distances`);
+* the metrics of :func:`formsim.metrics.metrics_from_series` of that series: the
+  formation error (and claims C1, C4) is over the graph's edges (the pairs the law sums
+  over), distances and clearances are at the stored samples and the event state.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 from ..errors import FormsimError
 from ..integrate.outcomes import Outcome
 from ..integrate.rk import fixed_step_count
-from ..metrics import _claims
+from ..metrics import Series, metrics_from_series
 from ..model.obstacles import ObstacleField
 from ..model.potentials import KERNELS, obstacle_potential
 from ..results import EventInfo, Result
@@ -36,9 +39,9 @@ from .sparse import SparseSwarm, simulate_sparse
 __all__ = [
     "swarm_of",
     "simulate_sparse_scenario",
+    "sparse_series",
     "sparse_lyapunov",
-    "sparse_metrics",
-    "min_agent_distance",
+    "nearest_distances",
 ]
 
 
@@ -91,17 +94,9 @@ def simulate_sparse_scenario(scenario, progress: Callable[[float], None] | None 
     compiled = "compiled" if after[1] > before[1] else "loaded" if after[0] > before[0] else None
     t, x, v = run.t, run.x, run.v
     status, message, event = run.status, run.message, run.event
-    u = np.empty_like(x)
-    out = np.empty(swarm.state_size)
-    m = swarm.n * swarm.dim
-    with np.errstate(all="ignore"):
-        for k in range(t.size):
-            st.rhs(swarm.pack(x[k], v[k]), out)
-            u[k] = out[m:].reshape(swarm.n, swarm.dim)
-        lyap = sparse_lyapunov(scenario, x, v)
-    bad = ~np.isfinite(lyap) | ~np.isfinite(u).all(axis=(1, 2))
-    if bad.any():
-        k = int(np.argmax(bad))
+    series = sparse_series(scenario, swarm, x, v)
+    if not series.finite.all():
+        k = int(np.argmax(~series.finite))
         if k == 0:
             raise FormsimError(
                 "agents",
@@ -109,13 +104,15 @@ def simulate_sparse_scenario(scenario, progress: Callable[[float], None] | None 
                 "the initial state, t=0 s; lower the gains or the initial speeds",
             )
         t_bad = float(t[k])
-        t, x, v, u, lyap = t[:k], x[:k], v[:k], u[:k], lyap[:k]
-        agents = tuple(int(i) for i in np.flatnonzero(~np.isfinite(u[-1]).all(axis=1)))
+        bad_u = series.u[k]
+        t, x, v, series = t[:k], x[:k], v[:k], series.head(k)
+        agents = tuple(int(i) for i in np.flatnonzero(~np.isfinite(bad_u).all(axis=1)))
         event = EventInfo("nonfinite", float(t[-1]), agents, None, x[-1].copy(), v[-1].copy())
         status = "diverged"
         why = Outcome.QUANTITY_OVERFLOW.message(reason="the input u or V of eq. (17)", t=t_bad)
         message = f"diverged after t={float(t[-1]):.6f} s: {why}"
-    metrics = sparse_metrics(scenario, t, x, v, u, lyap, status, event)
+    minima = None if event is None else nearest_distances(scenario, event.x[None])
+    metrics = metrics_from_series(scenario, t, series, status, event, event_minima=minima)
     nsteps = int(run.stats["nsteps"])
     stats = {
         "method": "rk4",
@@ -129,7 +126,11 @@ def simulate_sparse_scenario(scenario, progress: Callable[[float], None] | None 
         "wall_time": float(run.stats["wall_time"]),
         "compiled": compiled,
     }
-    return Result(scenario, t, x, v, u, {}, lyap, status, message, metrics, event, stats, u)
+    u = series.u
+    terms = series.u_terms
+    return Result(
+        scenario, t, x, v, u, terms, series.lyapunov, status, message, metrics, event, stats, u
+    )
 
 
 def sparse_lyapunov(scenario, x: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -165,82 +166,66 @@ def sparse_lyapunov(scenario, x: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-def min_agent_distance(x_all: np.ndarray) -> float | None:
-    """``min over samples and pairs of ||x_i - x_j||`` for ``(S, n, d)``, via cKDTree.
+def nearest_distances(scenario, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample the minimum pair distance and each obstacle's clearance, via cKDTree.
 
-    At the stored samples only (thinned for large runs). The one place the sparse path
-    measures agent distances, so that a continuous-time minimum can replace it.
+    Parameters
+    ----------
+    scenario : Scenario
+    x : ndarray, shape (S, n, d)
+        Positions (m).
+
+    Returns
+    -------
+    min_pair : ndarray, shape (S,)
+        ``min_{i<j} ||x_i - x_j||`` (m); inf with one agent.
+    clearance : ndarray, shape (S, m)
+        Per obstacle ``min_i ||x_i - O_k|| - r_k`` (m): the nearest agent of each centre.
+
+    One tree of the agents per sample (``O(n log n)``), queried at the agents (``k = 2``)
+    and at the ``m`` centres (``k = 1``): no ``m x n`` or ``n x n`` array.
     """
     from scipy.spatial import cKDTree
 
-    if x_all.shape[1] < 2:
-        return None
-    return float(min(cKDTree(xs).query(xs, k=2)[0][:, 1].min() for xs in x_all))
-
-
-def _obstacle_clearances(scenario, x_all: np.ndarray, x: np.ndarray):
-    """Per obstacle the min over samples of ``δ - r`` (nearest agent), and per stored
-    sample whether any agent is within a detection radius."""
-    from scipy.spatial import cKDTree
-
+    S, n = x.shape[0], x.shape[1]
     obs = scenario.obstacles
-    if not obs:
-        return [], np.zeros(x.shape[0], dtype=bool)
-    centers = np.array([o.center for o in obs])
+    centers = np.array([o.center for o in obs]).reshape(-1, scenario.dim)
     radius = np.array([o.radius for o in obs])
-    big_r = np.array([o.detection_radius for o in obs])
-    clear = np.full(len(obs), np.inf)
-    inside = np.zeros(x.shape[0], dtype=bool)
-    for k, xs in enumerate(x_all):
-        near, _ = cKDTree(xs).query(centers, k=1)
-        clear = np.minimum(clear, near - radius)
-        if k < x.shape[0]:
-            inside[k] = bool((near <= big_r).any())
-    return [float(c) for c in clear], inside
+    min_pair = np.full(S, np.inf)
+    clear = np.empty((S, len(obs)))
+    for k in range(S):
+        tree = cKDTree(x[k])
+        if n > 1:
+            min_pair[k] = float(tree.query(x[k], k=2)[0][:, 1].min())
+        if len(obs):
+            clear[k] = tree.query(centers, k=1)[0] - radius
+    return min_pair, clear
 
 
-def sparse_metrics(scenario, t, x, v, u, lyapunov, status, event=None) -> dict:
-    """The metrics of :func:`formsim.metrics.compute_metrics` for a run stored sparsely.
+def sparse_series(scenario, swarm: SparseSwarm, x: np.ndarray, v: np.ndarray) -> Series:
+    """The :class:`formsim.metrics.Series` of a sparse run's stored samples, ``O(T n d + T m)``.
 
-    Departures, for ``O(N k)`` memory: ``formation_error`` (and claims C1, C4) is the max
-    over the graph's edges of ``| ||x_i - x_j|| - h_ij |`` (the pairs the formation law
-    sums over), not over all pairs; distances and clearances are taken at the stored
-    samples (and the event state) with cKDTree. Overflows are ``None``, as there.
+    The terms, ``u``, ``V``, ``dV/dt``, the formation error over the graph's edges, the
+    velocity disagreement, ``Σ||u_i||²``, ``max ||u_i||`` and the detection-zone flag from
+    :func:`formsim.backends.sparse_series.sample_compiled`; the minimum pair distance and
+    the clearances from :func:`nearest_distances`. ``u_nominal`` is ``u`` (no filter).
     """
-    g, f = scenario.graph, scenario.formation
-    ftol, vtol = scenario.formation_tolerance, scenario.velocity_tolerance
-    with np.errstate(all="ignore"):
-        ef = np.array([f.edge_error(xs, g) for xs in x])
-        ev = np.linalg.norm(v - v.mean(axis=1, keepdims=True), axis=-1).max(axis=1)
-        ok = (ef < ftol) & (ev < vtol)
-        conv = None
-        if status == "ok" and ok[-1]:
-            bad = np.flatnonzero(~ok)
-            conv = float(t[0] if bad.size == 0 else t[bad[-1] + 1])
-        x_all = x if event is None else np.concatenate([x, event.x[None]], axis=0)
-        clear, inside = _obstacle_clearances(scenario, x_all, x)
-        if event is not None and event.obstacle is not None:
-            clear[event.obstacle] = 0.0
-        effort = float(np.trapezoid((u * u).sum(axis=(1, 2)), t)) if t.size > 1 else 0.0
-        dv = np.diff(lyapunov)
-        max_inc = float(dv.max()) if dv.size else 0.0
-        metrics = {
-            "formation_error": float(ef[-1]),
-            "velocity_disagreement": float(ev[-1]),
-            "convergence_time": conv,
-            "min_agent_distance": min_agent_distance(x_all),
-            "min_obstacle_clearance": clear,
-            "control_effort": effort,
-            "lyapunov_initial": float(lyapunov[0]),
-            "lyapunov_final": float(lyapunov[-1]),
-            "lyapunov_max_increase": max_inc,
-            "max_control": float(np.linalg.norm(u, axis=-1).max()),
-            "t_final": float(t[-1] if event is None else event.t),
-        }
-    hit = event is not None and event.obstacle is not None
-    metrics["claims"] = _claims(scenario, t, ef, ev, clear, inside, lyapunov, max_inc, status, hit)
-    for key, value in metrics.items():
-        if isinstance(value, float) and not np.isfinite(value):
-            metrics[key] = None
-    metrics["min_obstacle_clearance"] = [c if np.isfinite(c) else None for c in clear]
-    return metrics
+    from .sparse_series import TERMS, sample_compiled
+
+    terms, u, scal = sample_compiled(swarm, x, v)
+    min_pair, clear = nearest_distances(scenario, x)
+    return Series(
+        dict(zip(TERMS, terms, strict=True)),
+        u,
+        u,
+        scal[:, 0].copy(),
+        scal[:, 1].copy(),
+        formation_error=scal[:, 2].copy(),
+        velocity_disagreement=scal[:, 3].copy(),
+        min_pair_distance=min_pair,
+        clearance=clear,
+        control_norm2=scal[:, 4].copy(),
+        max_control=scal[:, 5].copy(),
+        inside_zone=scal[:, 6] != 0.0,
+        finite=scal[:, 7] != 0.0,
+    )
