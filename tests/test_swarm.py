@@ -274,6 +274,15 @@ def test_cli_run_writes_bounded_outputs(tmp_path):
     assert "(sparse)" in res.stdout and "the least over 20 obstacles" in res.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solver"]["backend"] == "sparse" and summary["n_agents"] == 2000
+    # the final state of every agent is in the npz, summary.json points there
+    assert summary["final"] == {"file": "trajectory.npz", "x": "x_final", "v": "v_final"}
+    assert (out / "summary.json").stat().st_size < 20_000
+    with np.load(out / "trajectory.npz") as z:
+        assert z["x_final"].shape == z["v_final"].shape == (2000, 2)
+        assert np.array_equal(z["x_final"], z["x"][-1])
+        assert np.array_equal(z["v_final"], z["v"][-1])
+        terms = z["u_formation"] + z["u_velocity"] + z["u_obstacle"]
+        assert np.allclose(terms, z["u"], rtol=0, atol=1e-10 * max(1.0, np.abs(z["u"]).max()))
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) - 1 == 200 * 11  # the seeded 200-agent sample at the 11 samples
     assert {p.name for p in out.iterdir()} >= {"paths.png", "errors.png", "trajectory.npz"}

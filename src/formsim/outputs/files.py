@@ -45,6 +45,10 @@ SUMMARY_KEYS = (
 )
 
 
+#: ``summary.json``'s ``final`` for a scenario stored sparsely: where the final state is.
+FINAL_POINTER = {"file": "trajectory.npz", "x": "x_final", "v": "v_final"}
+
+
 def summary_dict(result: Result) -> dict:
     """The content of ``summary.json`` for one run."""
     ev = result.event
@@ -56,6 +60,11 @@ def summary_dict(result: Result) -> dict:
     # Timings and whether this process compiled the kernels vary between reruns.
     solver = {k: v for k, v in result.stats.items() if k not in ("wall_time", "compiled")}
     sc = result.scenario
+    final = {"x": final_x.tolist(), "v": final_v.tolist()}
+    if getattr(sc, "sparse", False):
+        # n x d numbers of a large swarm are data, not a summary: they go in the npz
+        # (write_run_into writes them as x_final, v_final), and summary.json points there.
+        final = dict(FINAL_POINTER)
     return {
         "formsim_version": __version__,
         "scenario": sc.name,
@@ -64,7 +73,7 @@ def summary_dict(result: Result) -> dict:
         "t_final": result.metrics["t_final"],
         "n_agents": sc.n,
         "dim": sc.dim,
-        "final": {"x": final_x.tolist(), "v": final_v.tolist()},
+        "final": final,
         "metrics": result.metrics,
         "event": event,
         "solver": solver,
@@ -178,6 +187,10 @@ def write_run_into(
         "lyapunov": result.lyapunov,
     }
     arrays.update({f"u_{k}": a for k, a in result.u_terms.items()})
+    if getattr(result.scenario, "sparse", False):  # summary.json's final points here
+        ev = result.event
+        arrays["x_final"] = ev.x if ev is not None else result.x[-1]
+        arrays["v_final"] = ev.v if ev is not None else result.v[-1]
     if (
         result.u_nominal is not None
         and result.u_nominal is not result.u

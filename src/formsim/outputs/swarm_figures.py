@@ -6,9 +6,11 @@ A run of 100,000 agents cannot be drawn agent by agent as the standard figures
 * ``paths.png``: left, every agent's final position as a dot (rasterised), the obstacle
   centres and :data:`SAMPLE_AGENTS` agents drawn with a seeded generator
   (:func:`agent_sample`, said in the title); right, a window of ``2 ZOOM_HALF`` m around
-  the sampled agent nearest the swarm's centre, with the paths (through the stored
-  samples) of every agent that starts in it and the obstacles at scale; in 3-D the first
-  two coordinates;
+  the obstacle nearest the swarm's centre, with the graph's edges among the agents that
+  start in it, their start positions and their displacements over the run as arrows,
+  magnified by a round factor said in the title and legend (agents move centimetres in
+  a 2 s run: unmagnified paths hide under their markers), and the obstacles at scale; in
+  3-D the first two coordinates;
 * ``errors.png``: the formation error over the graph's edges, the velocity disagreement
   and ``V`` of eq. (17) at the stored samples.
 
@@ -61,18 +63,49 @@ def _paths(result):
     centers = np.array([ob.center[:2] for ob in sc.obstacles]).reshape(-1, 2)
     over.plot(centers[:, 0], centers[:, 1], ".", ms=3, color="tab:red", label="obstacle centres")
     over.plot(final[idx, 0], final[idx, 1], "s", ms=2, color="navy", label="seeded sample")
-    # The zoom: a window of ZOOM_HALF around the sample agent nearest the centre of the swarm.
+    # The zoom: a window of ZOOM_HALF around the obstacle nearest the swarm's centre (the
+    # sampled agent nearest it without obstacles), so that avoidance is in view.
     mid = final.mean(axis=0)
-    c = final[idx[np.argmin(np.linalg.norm(final[idx] - mid, axis=1))]]
+    if len(centers):
+        c = centers[np.argmin(np.linalg.norm(centers - mid, axis=1))]
+    else:
+        c = final[idx[np.argmin(np.linalg.norm(final[idx] - mid, axis=1))]]
     lo, hi = c - ZOOM_HALF, c + ZOOM_HALF
-    over.add_patch(Rectangle(lo, *(hi - lo), fill=False, color="k", lw=1.0, label="zoom (right)"))
+    over.add_patch(Rectangle(lo, *(hi - lo), fill=False, color="k", lw=1.0))
+    over.plot(*c, "s", ms=9, mfc="none", mec="k", mew=1.2, label="zoom (right)")
     over.set_aspect("equal")
     over.set_title(f"all {n:,} agents at t = {result.metrics['t_final']:g} s", fontsize=9)
-    over.legend(loc="upper right", fontsize=7, markerscale=3)
+    over.legend(loc="upper right", fontsize=7, markerscale=1.5)
     inside = np.flatnonzero(((x[0] >= lo) & (x[0] <= hi)).all(axis=1))
-    zoom.plot(x[:, inside, 0], x[:, inside, 1], lw=0.8, color="tab:blue")
-    zoom.plot(x[0, inside, 0], x[0, inside, 1], "o", ms=2, color="tab:blue", label="start")
-    zoom.plot(x[-1, inside, 0], x[-1, inside, 1], "s", ms=2, color="navy", label="end")
+    # Agents move a few centimetres in a short run: the paths would hide under their
+    # markers, so the displacement x(t_end) - x(0) is drawn as an arrow magnified by `gain`
+    # (a round number that makes the largest arrow in the window about 1 m long).
+    disp = x[-1, inside] - x[0, inside]
+    big = float(np.linalg.norm(disp, axis=1).max()) if inside.size else 0.0
+    gain = _round_gain(1.0 / big) if big > 0 else 1.0
+    g = sc.graph
+    if inside.size:
+        pos = np.full(n, -1)
+        pos[inside] = np.arange(inside.size)
+        rows = np.repeat(np.arange(n), np.diff(g.indptr))
+        both = (pos[rows] >= 0) & (pos[g.indices] >= 0) & (rows < g.indices)
+        for i, j in zip(rows[both], g.indices[both], strict=True):
+            zoom.plot(*x[-1, [i, j]].T[:2], lw=0.5, color="0.75", zorder=1)
+    zoom.plot([], [], lw=0.5, color="0.75", label="graph edges (end)")
+    zoom.plot(x[0, inside, 0], x[0, inside, 1], "o", ms=3, color="tab:blue", label="start")
+    zoom.quiver(
+        x[0, inside, 0],
+        x[0, inside, 1],
+        gain * disp[:, 0],
+        gain * disp[:, 1],
+        angles="xy",
+        scale_units="xy",
+        scale=1.0,
+        width=0.004,
+        color="navy",
+        zorder=3,
+        label=f"displacement ×{gain:g}",
+    )
     for ob in sc.obstacles:
         if np.all(np.abs(ob.center[:2] - c) <= ZOOM_HALF + ob.detection_radius):
             zoom.add_patch(Circle(ob.center[:2], ob.radius, color="tab:red", lw=0))
@@ -83,9 +116,10 @@ def _paths(result):
     zoom.set_ylim(lo[1], hi[1])
     zoom.set_aspect("equal")
     zoom.legend(loc="upper right", fontsize=7)
+    longest = f" (longest {big:.2g} m)" if big > 0 else ""
     zoom.set_title(
-        f"paths of the {inside.size} agents in a {2 * ZOOM_HALF:g} m window (obstacles red, "
-        "detection radius dotted)",
+        f"{inside.size} agents in a {2 * ZOOM_HALF:g} m window: displacement over the run "
+        f"×{gain:g}{longest}\nobstacles red, detection radius dotted",
         fontsize=9,
     )
     for ax in (over, zoom):
@@ -93,10 +127,18 @@ def _paths(result):
         ax.set_ylabel("y (m)" if sc.dim > 1 else "(1-D)")
     fig.suptitle(
         f"{sc.name}: {idx.size} of {n:,} agents marked (seeded sample, seed {SAMPLE_SEED}); "
-        f"paths through the {result.t.size} stored samples",
+        f"displacements from {result.t.size} stored samples",
         fontsize=10,
     )
     return fig
+
+
+def _round_gain(raw: float) -> float:
+    """The largest of 1, 2, 5 times a power of ten at most ``raw`` (and at least 1)."""
+    if raw <= 1.0:
+        return 1.0
+    e = 10.0 ** np.floor(np.log10(raw))
+    return float(max(m * e for m in (1.0, 2.0, 5.0) if m * e <= raw))
 
 
 def _errors(result):

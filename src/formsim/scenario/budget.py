@@ -293,8 +293,9 @@ def sparse_memory_estimate(
     ``graph`` 8 · 12 · 2 k n: the symmetric kNN edges (at most ``2 k n``) as the scenario's
     CSR, rows and desired distances, the engine's copies, and the sort keys of the build;
     ``state`` 8 · 12 n d: the state, its next value and the RK4 stages; ``series``
-    ``8 · 3 n d S``: ``x``, ``v``, ``u`` at the ``S`` stored samples (thinned,
-    :func:`stored_every`); ``obstacles`` 8 · 16 m.
+    ``8 · 6 n d S``: ``x``, ``v``, ``u`` and the three terms of the series
+    (:func:`formsim.backends.sparse_run.sparse_series`) at the ``S`` stored samples
+    (thinned, :func:`stored_every`); ``obstacles`` 8 · 16 m.
     """
     nf, df = _as_float(n), _as_float(d)
     steps = max(_as_float(samples) - 1.0, 1.0)
@@ -303,7 +304,7 @@ def sparse_memory_estimate(
     return {
         "graph": 8.0 * 12 * 2 * k * nf,
         "state": 8.0 * 12 * nf * df,
-        "series": 8.0 * 3 * nf * df * stored,
+        "series": 8.0 * 6 * nf * df * stored,
         "obstacles": 8.0 * 16 * obstacles,
     }
 
