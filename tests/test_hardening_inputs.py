@@ -373,13 +373,14 @@ def test_the_memory_estimate_bounds_the_measured_peak():
 
 
 def test_numpy_path_hangs_are_refused_up_front():
-    # 2,000 agents with a complete graph, 1,000 with scipy:Radau, 3,000 under Olfati-Saber:
-    # each used to run for many minutes on the numpy path. Since the pair arrays go over
-    # blocks of samples, the work budget (not the memory budget) refuses them.
+    # 2,000 agents with a complete graph, 1,000 with scipy:Radau, 3,000 under Olfati-Saber
+    # with the CBF filter: each used to run for many minutes on the numpy path. Since the
+    # pair arrays go over blocks of samples, the work budget (not the memory budget)
+    # refuses them.
     cases = [
         _swarm(2000, actuator={"u_max": 5.0}),
         _swarm(1000, time={"method": "scipy:Radau"}),
-        _swarm(3000, protocol={"name": "olfati-saber"}),
+        _swarm(3000, protocol={"name": "olfati-saber+cbf"}),
     ]
     for data in cases:
         n = data["agents"]["count"]
@@ -397,11 +398,13 @@ def test_numpy_path_hangs_are_refused_by_the_work_budget_when_memory_allows(monk
     ):
         scenario_from_dict(_swarm(1000, time={"method": "scipy:Radau"}))
     with pytest.raises(ScenarioError, match=r"^agents\.count: 3000 agents on the numpy path"):
-        scenario_from_dict(_swarm(3000, protocol={"name": "olfati-saber"}))
-    # The paper's law is compiled: validation lets it through; asking for numpy is refused.
-    sc = scenario_from_dict(_swarm(2000))
-    with pytest.raises(FormsimError, match=r"^agents\.count: 2000 agents on the numpy path"):
-        fs.simulate(sc, backend="numpy")
+        scenario_from_dict(_swarm(3000, protocol={"name": "olfati-saber+cbf"}))
+    # The paper's and the rivals' laws are compiled: validation lets them through; asking
+    # for numpy is refused.
+    for name in ("paper", "olfati-saber"):
+        sc = scenario_from_dict(_swarm(2000, protocol={"name": name}))
+        with pytest.raises(FormsimError, match=r"^agents\.count: 2000 agents on the numpy path"):
+            fs.simulate(sc, backend="numpy")
 
 
 # -- starts inside a barrier's numerical range --------------------------------------
