@@ -108,6 +108,7 @@ def _tetra(name, options=False, schedule=True):
 
 
 CASES = {
+    "paper": lambda: _crossing("paper"),  # TERM_SLOTS of the paper's law, for the series
     "lc": lambda: _crossing("linear-consensus"),
     "lc-options-graph-noref": lambda: _crossing(
         "linear-consensus", options=True, reference=None, pairs="graph"
@@ -199,7 +200,9 @@ def test_rhs_and_term_slots_match_the_numpy_twin(case):
         terms = protocol.control_terms(x, v, t)
         for name in names:
             got = ws[slots[name]]
-            if name in ("obstacle",):
+            if name == "formation":
+                got = -got.T
+            elif name in ("velocity", "obstacle"):
                 got = -got
             elif name == "reference":
                 got = -p.ref_gain * (v - got[0]) * p.ref_mask[:, None]
