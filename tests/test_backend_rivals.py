@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from formsim import load_scenario, simulate
+from formsim.backends import _shared as S
 from formsim.backends import compiled_supported, select_backend
 from formsim.backends import dense as C
 from formsim.backends import rivals as R
@@ -161,9 +162,9 @@ def test_rivals_are_compiled_and_auto_picks_numba():
 def test_paper_params_keep_the_rival_fields_empty():
     p = C.params_from_scenario(load_scenario("paper-b"))
     assert p.law == C.LAW_PAPER and not p.has_coincide_event
-    assert p.lc_L.size == p.os_k.size == p.os_times.size == 0
+    assert p.lc_L.size == p.os_k.size == p.os_tk.size == 0
     ws = C._workspace(p)
-    assert ws[C.WS_U].size == ws[C.WS_W].size == 0
+    assert ws[S.WS_U].size == ws[S.WS_W].size == 0
 
 
 def test_coincide_event_flag_follows_closed_loop():

@@ -10,7 +10,8 @@ pins this module to the reference.
 
 Each law is one scalar ``@njit`` function that every loop calls: the formation kernel's
 ``∂φ/∂s`` (:func:`_kernel_ds`, eqs. 9-10), the velocity adjust function ``Ψ``
-(:func:`_velocity_adjust`, eq. 12) and the obstacle gradient (:func:`_obstacle_ds2`, eq. 14),
+(:func:`_velocity_adjust`, eq. 12) and the obstacle gradient (:func:`_obstacle_ds2`, eq. 14,
+in :mod:`formsim.backends._shared` with the options and law codes both law files use),
 twins of :mod:`formsim.model.potentials`. Run outcomes and their messages come from
 :class:`formsim.integrate.outcomes.Outcome`.
 
@@ -98,6 +99,22 @@ from ..integrate.events import EventRecord
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
 from ._cache import stamp
+from ._shared import (
+    _HOT,
+    _JIT,
+    LAW_CODES,
+    LAW_LINEAR_CONSENSUS,
+    LAW_OLFATI_SABER,
+    LAW_PAPER,
+    WS_F,
+    WS_FO,
+    WS_FV,
+    WS_U,
+    WS_VR,
+    WS_X,
+    _obstacle_ds2,
+)
+from .rivals import OS_CONSTANTS, _rival_block, _rival_prologue
 
 __all__ = [
     "CompiledParams",
@@ -109,12 +126,6 @@ __all__ = [
     "PARALLEL_MIN_AGENTS",
     "STATUS_NAMES",
 ]
-
-_JIT = {"cache": True, "error_model": "numpy"}  # fastmath stays off: results must not drift
-# Kernels that allocate nothing run without numba's reference counting: with it, every
-# array reached through ``p`` or ``ws`` costs an atomic incref/decref pair per call that
-# numba's pruning pass does not always remove (about 0.6 us per right-hand side at n=4).
-_HOT = {**_JIT, "_nrt": False}
 
 #: Single runs with at least this many agents evaluate the right-hand side with threads.
 PARALLEL_MIN_AGENTS = 256
@@ -175,15 +186,6 @@ _DP_INIT_EXPONENT = 1.0 / (DormandPrince.order + 1)
 _EPS4 = 4 * np.finfo(float).eps
 _LAST_STEP_SLACK = LAST_STEP_SLACK  # rk.fixed_step_end's rule, applied in _run
 
-#: The integer code of each compiled law (``CompiledParams.law``): the paper's eq. (16)
-#: here, the rivals in :mod:`formsim.backends.rivals`.
-LAW_CODES = {"paper": 0, "linear-consensus": 1, "olfati-saber": 2}
-LAW_PAPER, LAW_LINEAR_CONSENSUS, LAW_OLFATI_SABER = 0, 1, 2
-
-# Slots of the right-hand-side workspace (_workspace): X (d, n) positions, F (d, n), Fv,
-# Fo (n, d), Vr (1, d), S (1, n) scratch, U (n, d), W (n, 4d) scratch, Lr (2, d).
-WS_X, WS_F, WS_FV, WS_FO, WS_VR, WS_S, WS_U, WS_W, WS_LR = range(9)
-
 #: Where each law leaves its terms (the names of its ``Protocol.terms``) in the
 #: workspace after a right-hand side, ``{law code: ((term name, slot), ...)}``. A term
 #: the scenario lacks (no reference) is not in its protocol's ``terms``. Each slot reads:
@@ -223,10 +225,11 @@ class CompiledParams(NamedTuple):
     distance 0 end the run, as ``ClosedLoop.events`` for a law that can merge them);
     linear consensus: its Laplacian ``lc_L`` (n, n), offsets ``lc_offsets`` (n, d) and
     gains; Olfati-Saber: its constants ``os_k`` (:data:`formsim.backends.rivals.OS_CONSTANTS`)
-    and the γ-agent's start ``os_start`` (d,), velocity ``os_vel`` (K, d) at ``os_times``
-    (K,) (empty: constant ``os_vel[0]``) and the schedule's displacement tables ``os_tk``,
-    ``os_vk``, ``os_cum``, ``os_slope``
-    (:meth:`~formsim.protocols.paper.ReferenceVelocityTerm.displacement_knots`).
+    and the γ-agent's start ``os_start`` (d,), its constant velocity ``os_vel`` (1, d)
+    (the mean initial velocity; empty when it moves with the reference's ``v_ref(t)``) and
+    the reference schedule's displacement tables ``os_tk``, ``os_vk``, ``os_cum``,
+    ``os_slope`` (:meth:`~formsim.protocols.paper.ReferenceVelocityTerm.displacement_knots`;
+    empty for a constant ``v_ref``).
     """
 
     n: int
@@ -271,7 +274,6 @@ class CompiledParams(NamedTuple):
     os_k: np.ndarray
     os_start: np.ndarray
     os_vel: np.ndarray
-    os_times: np.ndarray
     os_tk: np.ndarray
     os_vk: np.ndarray
     os_cum: np.ndarray
@@ -401,15 +403,13 @@ def _rival_fields(scenario, n: int, d: int) -> tuple:
     can_merge = law != LAW_PAPER or p.cbf or (act is not None and act.u_max is not None)
     coincide = bool(n > 1 and can_merge and not scenario.collision_distance > 0)
     lc_L, lc_off, kp, kv = np.zeros((0, 0)), np.zeros((0, d)), 0.0, 0.0
-    os_k, start, vel, times = np.zeros(0), np.zeros(d), np.zeros((1, d)), np.zeros(0)
+    os_k, start, vel = np.zeros(0), np.zeros(d), np.zeros((1, d))
     tk, vk, cum, slope = np.zeros(0), np.zeros((0, d)), np.zeros((0, d)), np.zeros((0, d))
     if law == LAW_LINEAR_CONSENSUS:
         term = build_protocol(scenario).terms[0]
         lc_L, lc_off = _f64(term.laplacian, (n, n)), _f64(term.offsets, (n, d))
         kp, kv = float(term.k_p), float(term.k_v)
     elif law == LAW_OLFATI_SABER:
-        from .rivals import OS_CONSTANTS
-
         term = build_protocol(scenario).terms[0]
         consts = {
             "eps": term.eps,
@@ -431,12 +431,11 @@ def _rival_fields(scenario, n: int, d: int) -> tuple:
         ref = leader.reference
         if ref is None:
             vel = _f64(leader.velocity, (1, d))
-        elif ref.times is None:
-            vel = _f64(ref.velocity, (1, d))
-        else:
-            times, vel = _f64(ref.times), _f64(ref.velocity, (ref.times.size, d))
-            tk, vk, cum, slope = (_f64(table) for table in ref.displacement_knots())
-    return (law, coincide, lc_L, lc_off, kp, kv, os_k, start, vel, times, tk, vk, cum, slope)
+        else:  # the γ-agent moves with v_ref(t): Vr, from ref_velocity and ref_times
+            vel = np.zeros((0, d))
+            if ref.times is not None:
+                tk, vk, cum, slope = (_f64(table) for table in ref.displacement_knots())
+    return (law, coincide, lc_L, lc_off, kp, kv, os_k, start, vel, tk, vk, cum, slope)
 
 
 # ----------------------------------------------------------------------------------
@@ -467,14 +466,7 @@ def _velocity_adjust(beta, e, ee):
     return (beta * e) / (1.0 + ee)
 
 
-@njit(**_HOT)
-def _obstacle_ds2(c, r2, big_r2, q):
-    """``2 ∂U/∂(δ^2)`` at ``q = δ^2 <= R^2`` with ``c = -2γ (R^2 - r^2)`` (eqs. 13-14).
-
-    Times ``(x_i - O)`` it is the gradient of eq. (14). For ``q <= r^2`` the same rational
-    expression continues, as :func:`~formsim.model.potentials.obstacle_potential_ds`.
-    """
-    return 2.0 * ((c * (big_r2 - q)) / math.pow(q - r2, 3.0))
+# The obstacle law, _obstacle_ds2, is in _shared.py: linear consensus uses it too.
 
 
 # The pair loops index with uint64: numba then emits no negative-index wraparound and
@@ -710,8 +702,9 @@ def _workspace(p):
 def _rhs_ws(t, y, p, ws, out):
     """Serial fused right-hand side ``out = f(t, y)`` using workspace ``ws``."""
     if p.law != LAW_PAPER:  # the rival laws (backends/rivals.py)
-        _rivals._rival_prologue(t, y, p, ws)
-        _rivals._rival_block(0, p.n, y, p, ws, out)
+        _prologue(t, y, ws[WS_X], ws[WS_VR], p)
+        _rival_prologue(t, p, ws)
+        _rival_block(0, p.n, y, p, ws, out)
         return
     X, F, Fv, Fo, Vr, S = ws[:6]
     _prologue(t, y, X, Vr, p)
@@ -727,11 +720,12 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
     """
     n = p.n
     if p.law != LAW_PAPER:  # the rival laws (backends/rivals.py)
-        _rivals._rival_prologue(t, y, p, ws)
+        _prologue(t, y, ws[WS_X], ws[WS_VR], p)
+        _rival_prologue(t, p, ws)
         cs = (n + nchunks - 1) // nchunks
         for c in prange(nchunks):
             i0 = min(n, c * cs)
-            _rivals._rival_block(i0, min(n, i0 + cs), y, p, ws, out)
+            _rival_block(i0, min(n, i0 + cs), y, p, ws, out)
         return
     X, F, Fv, Fo, Vr, S = ws[:6]
     _prologue(t, y, X, Vr, p)
@@ -2194,8 +2188,3 @@ def solve_batch_compiled(
 
 # Every cached kernel above is keyed on all the compiled sources (backends._cache).
 stamp(globals())
-
-# The rival laws, called by _rhs_ws and _rhs_ws_par. Imported last: rivals.py reads this
-# module's scalar laws and constants, and numba looks the module attribute up only when
-# it compiles.
-from . import rivals as _rivals  # noqa: E402

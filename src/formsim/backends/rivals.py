@@ -1,8 +1,9 @@
 """Compiled (numba) rival laws: linear consensus and Olfati-Saber, with the energy ``V``.
 
 The dense engine (:mod:`formsim.backends.dense`) runs these when its parameters carry
-the law code (:data:`~formsim.backends.dense.LAW_CODES`) of a rival:
-:func:`_rival_prologue` once per right-hand side, then :func:`_rival_block` for agents
+the law code (:data:`~formsim.backends._shared.LAW_CODES`) of a rival: its own prologue
+(``v_ref(t)``) and :func:`_rival_prologue` once per right-hand side, then
+:func:`_rival_block` for agents
 ``i0 <= i < i1`` (all of them, or a thread's chunk: each agent's sums run in one order,
 so a chunked evaluation is bit-identical to the serial one). The numpy twins are
 :class:`formsim.protocols.linear_consensus.LinearConsensusTerm` (with the paper's
@@ -40,19 +41,7 @@ import numpy as np
 from numba import njit
 
 from ._cache import stamp
-from .dense import (
-    _HOT,
-    LAW_LINEAR_CONSENSUS,
-    WS_FO,
-    WS_LR,
-    WS_U,
-    WS_VR,
-    WS_W,
-    WS_X,
-    _interp,
-    _obstacle_ds2,
-    _prologue,
-)
+from ._shared import _HOT, LAW_OLFATI_SABER, WS_FO, WS_LR, WS_U, WS_VR, WS_W, _obstacle_ds2
 
 __all__ = ["lyapunov", "OS_CONSTANTS"]
 
@@ -177,25 +166,30 @@ def _obstacle_potential(gamma, r2, big_r2, q):
 
 
 @njit(**_HOT)
-def _leader(t, p, Lr):
-    """The γ-agent ``q_r(t)`` into ``Lr[0]``, ``p_r(t)`` into ``Lr[1]`` (``GammaAgent``)."""
+def _leader(t, p, Vr, Lr):
+    """The γ-agent (``GammaAgent``): ``q_r(t)`` into ``Lr[0]``, ``p_r(t)`` into ``Lr[1]``.
+
+    Without a reference it moves with ``os_vel[0]``; with one, with ``v_ref(t)``, which
+    the dense engine's prologue has put in ``Vr[0]``.
+    """
     for k in range(p.d):
-        if p.os_times.size == 0:  # constant v_ref, or the mean initial velocity
+        if p.os_vel.shape[0] > 0:  # no reference: the mean initial velocity
             Lr[0, k] = p.os_start[k] + t * p.os_vel[0, k]
             Lr[1, k] = p.os_vel[0, k]
+        elif p.os_tk.size == 0:  # a constant v_ref
+            Lr[0, k] = p.os_start[k] + t * Vr[0, k]
+            Lr[1, k] = Vr[0, k]
         else:
             disp = _ref_displacement(t, p.os_tk, p.os_vk, p.os_cum, p.os_slope, k)
             Lr[0, k] = p.os_start[k] + disp
-            Lr[1, k] = _interp(t, p.os_times, p.os_vel, k)
+            Lr[1, k] = Vr[0, k]
 
 
 @njit(**_HOT)
-def _rival_prologue(t, y, p, ws):
-    """What every agent reads: ``v_ref(t)`` (linear consensus) or the γ-agent."""
-    if p.law == LAW_LINEAR_CONSENSUS:
-        _prologue(t, y, ws[WS_X], ws[WS_VR], p)
-    else:
-        _leader(t, p, ws[WS_LR])
+def _rival_prologue(t, p, ws):
+    """What every agent of a rival law reads besides ``v_ref(t)``: the γ-agent."""
+    if p.law == LAW_OLFATI_SABER:
+        _leader(t, p, ws[WS_VR], ws[WS_LR])
 
 
 @njit(**_HOT)
@@ -340,10 +334,10 @@ def _olfati_saber_block(i0, i1, y, p, ws, out):
 @njit(**_HOT)
 def _rival_block(i0, i1, y, p, ws, out):
     """``out`` for agents ``i0 <= i < i1`` under the rival law ``p.law``."""
-    if p.law == LAW_LINEAR_CONSENSUS:
-        _linear_block(i0, i1, y, p, ws, out)
-    else:
+    if p.law == LAW_OLFATI_SABER:
         _olfati_saber_block(i0, i1, y, p, ws, out)
+    else:
+        _linear_block(i0, i1, y, p, ws, out)
 
 
 # ----------------------------------------------------------------------------------
