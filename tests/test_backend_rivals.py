@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from formsim import load_scenario, simulate
+from formsim.backends import _shared as S
 from formsim.backends import compiled_supported, select_backend
 from formsim.backends import dense as C
 from formsim.backends import rivals as R
@@ -108,6 +109,7 @@ def _tetra(name, options=False, schedule=True):
 
 
 CASES = {
+    "paper": lambda: _crossing("paper"),  # TERM_SLOTS of the paper's law, for the series
     "lc": lambda: _crossing("linear-consensus"),
     "lc-options-graph-noref": lambda: _crossing(
         "linear-consensus", options=True, reference=None, pairs="graph"
@@ -178,9 +180,9 @@ def test_a_saturated_rival_compiled_equals_numpy():
 def test_paper_params_keep_the_rival_fields_empty():
     p = C.params_from_scenario(load_scenario("paper-b"))
     assert p.law == C.LAW_PAPER and not p.has_coincide_event
-    assert p.lc_L.size == p.os_k.size == p.os_times.size == 0
+    assert p.lc_L.size == p.os_k.size == p.os_tk.size == 0
     ws = C._workspace(p)
-    assert ws[C.WS_U].size == ws[C.WS_W].size == 0
+    assert ws[S.WS_U].size == ws[S.WS_W].size == 0
 
 
 def test_coincide_event_flag_follows_closed_loop():
@@ -217,7 +219,9 @@ def test_rhs_and_term_slots_match_the_numpy_twin(case):
         terms = protocol.control_terms(x, v, t)
         for name in names:
             got = ws[slots[name]]
-            if name in ("obstacle",):
+            if name == "formation":
+                got = -got.T
+            elif name in ("velocity", "obstacle"):
                 got = -got
             elif name == "reference":
                 got = -p.ref_gain * (v - got[0]) * p.ref_mask[:, None]
