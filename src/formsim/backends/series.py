@@ -52,7 +52,9 @@ def term_names(scenario) -> tuple[str, ...]:
 
 @njit(**_JIT)
 def _new_workspace(n, d):
-    """As :func:`formsim.backends.dense._workspace`, inside compiled code (one per thread)."""
+    """As :func:`formsim.backends.dense._workspace` for the paper law (zero-size ``U``,
+    ``W``), inside compiled code (one per thread): all nine slots, as ``_rhs_ws`` types
+    the rivals' branch too."""
     return (
         np.empty((d, n)),
         np.empty((d, n)),
@@ -60,6 +62,9 @@ def _new_workspace(n, d):
         np.empty((n, d)),
         np.empty((1, d)),
         np.empty((1, n)),
+        np.empty((0, d)),
+        np.empty((0, 4 * d)),
+        np.empty((2, d)),
     )
 
 
