@@ -43,17 +43,16 @@ def near_miss(dt: float, method: str = "dopri5") -> fs.Scenario:
 
 
 def _run(sc: fs.Scenario, dt: float, backend: str):
-    """``sc`` sampled every ``dt`` s, its first step from the stepper's estimate (not from
-    ``dt``, which simulate() passes as the first-step guess): the same steps for every
-    output grid."""
+    """``sc`` sampled every ``dt`` s, ``dt`` given as simulate() gives it (no fixed first
+    step: the adaptive stepper estimates its own): the same steps for every output grid."""
     from formsim.backends.dense import solve_compiled
 
     loop = ClosedLoop(sc)
     y0 = loop.pack(sc.positions, sc.velocities)
     t_eval = output_grid(sc.time.t_final, dt)
     if backend == "numba":
-        return solve_compiled(sc, t_eval, y0, "dopri5", 1e-8, 1e-8, None)
-    return solve(loop, t_eval, y0, "dopri5", events=loop.events(), extrema=_tracker(sc))
+        return solve_compiled(sc, t_eval, y0, "dopri5", 1e-8, 1e-8, dt)
+    return solve(loop, t_eval, y0, "dopri5", dt=dt, events=loop.events(), extrema=_tracker(sc))
 
 
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
@@ -66,6 +65,15 @@ def test_exact_minima_do_not_depend_on_the_output_interval(backend):
         assert s.extrema.clearance[0] == pytest.approx(graze[0].extrema.clearance[0], rel=1e-9)
     for s in miss[1:]:
         assert s.extrema.agent_distance == pytest.approx(miss[0].extrema.agent_distance, rel=1e-9)
+    # through the front door: the reported minima do not depend on time.dt either
+    ran = [fs.simulate(near_miss(dt), backend=backend).metrics for dt in DTS]
+    for m in ran[1:]:
+        assert m["min_agent_distance"] == pytest.approx(ran[0]["min_agent_distance"], rel=1e-9)
+    ran = [fs.simulate(grazing(dt), backend=backend).metrics for dt in DTS]
+    for m in ran[1:]:
+        np.testing.assert_allclose(
+            m["min_obstacle_clearance"], ran[0]["min_obstacle_clearance"], rtol=1e-9, atol=0
+        )
     # the sampled minimum at the coarsest grid is well above the exact one
     x = ClosedLoop(grazing(0.1)).unpack(graze[0].y)[0]
     sampled = float(grazing(0.1).obstacles[0].clearance(x).min())

@@ -227,7 +227,9 @@ def test_speed_of_1e30_ends_within_a_step_budget():
 
 def test_overflow_of_v_at_a_stored_sample_ends_the_run_as_diverged():
     # A leader pulled to 1e155 m/s: the right-hand side stays finite, V = |v|^2/2 does not.
-    ov = {"reference.velocity": [1e155, 0.0, 0.0], "reference.gain": 100.0}
+    # RK4 steps the first dt: dopri5's own first-step estimate (1e-30 s for an input of
+    # 1e157) is below the step floor, so that run ends at t=0 as a collapsed step instead.
+    ov = {"reference.velocity": [1e155, 0.0, 0.0], "reference.gain": 100.0, "time.method": "rk4"}
     sc = load_scenario("octahedron-3d", overrides=ov)
     for backend in ("numba", "numpy"):
         r = fs.simulate(sc, backend=backend)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .integrate import Event
+from .integrate.events import obstacle_screen, pair_screen
 from .integrate.outcomes import Outcome
 from .model.obstacles import ObstacleField
 from .protocols.build import build_protocol
@@ -72,7 +73,8 @@ class ClosedLoop:
                 i, k = self.obstacle_contact(y)
                 return Outcome.EVENT_OBSTACLE.message(t=t, agent=i, obstacle=k, radius=f.radius[k])
 
-            evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed))
+            screen = obstacle_screen(self.n, self.d, f.centers, f.radius)
+            evs.append(Event("obstacle", g_obstacle, describe_obstacle, self._max_speed, screen))
         dmin = self.scenario.collision_distance
         if self.n > 1 and dmin > 0:
             iu = np.triu_indices(self.n, 1)
@@ -88,7 +90,8 @@ class ClosedLoop:
             def relative_speed(t, y):
                 return 2.0 * self._max_speed(t, y)
 
-            evs.append(Event("agents", g_agents, describe_agents, relative_speed))
+            screen = pair_screen(self.n, self.d, dmin, squared=False)
+            evs.append(Event("agents", g_agents, describe_agents, relative_speed, screen))
         elif self.can_merge:
             # Without a collision distance, coincident agents are still a collision (at
             # distance 0): V of eq. (17) is undefined there. No rate bound: a distance
@@ -104,7 +107,8 @@ class ClosedLoop:
             def describe_coincide(t, y):
                 return self.coincidence_message(t, *self.agent_contact(y))
 
-            evs.append(Event("agents", g_coincide, describe_coincide))
+            screen = pair_screen(self.n, self.d, 0.0, squared=True)
+            evs.append(Event("agents", g_coincide, describe_coincide, None, screen))
         return evs
 
     @staticmethod

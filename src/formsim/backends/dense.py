@@ -97,7 +97,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..integrate.driver import EVENT_PROBES, SCAN_BUDGET, STALL_WINDOW
-from ..integrate.events import EventRecord
+from ..integrate.events import SCREEN_MARGIN, EventRecord
 from ..integrate.extrema import MAX_DEGREE, POLY_SPLITS, Extrema
 from ..integrate.extrema import poly_min as _poly_min_py
 from ..integrate.outcomes import CHORD_NOTE, Outcome
@@ -167,6 +167,7 @@ _NI, _NF = 11, 5
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = SAFETY, MIN_FACTOR, MAX_FACTOR  # rk's step control
 _PROBES = np.array(EVENT_PROBES)
 _SCAN_BUDGET = SCAN_BUDGET  # the driver's rate-scan budget per event and step
+_SCREEN_MARGIN = SCREEN_MARGIN  # the step screen's relative margin
 _STALL_WINDOW = STALL_WINDOW  # the driver's stall check: accepted steps per window
 _RK4_A = np.ascontiguousarray(RK4.A, dtype=np.float64)
 _RK4_B = np.ascontiguousarray(RK4.B, dtype=np.float64)
@@ -971,14 +972,18 @@ def _scaled_sq(u, y, atol, rtol, buf):
 
 @njit(**_HOT)
 def _initial_step(t, y, f, t_bound, atol, rtol, p, ws, nch, nf, buf, ystg, f1, stk, stf):
-    """``RungeKutta._initial_step`` (Hairer, Nørsett & Wanner II.4)."""
+    """``RungeKutta._initial_step`` (Hairer, Nørsett & Wanner II.4); 0 where the scaled
+    norms overflow, with no right-hand side evaluated, as there."""
     m = y.size
     _scaled_sq(y, y, atol, rtol, buf)
     d0 = _rms_sq(buf, stk, stf)
     _scaled_sq(f, y, atol, rtol, buf)
     d1 = _rms_sq(buf, stk, stf)
     h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
-    h0 = min(h0, t_bound - t)
+    span = t_bound - t
+    if not (h0 > 0.0 and span > 0.0):  # 0 or NaN: the norms overflowed (or no span)
+        return 0.0  # below every step floor: the run ends FAIL_UNDERFLOW at t0
+    h0 = min(h0, span)
     for j in range(m):
         ystg[j] = y[j] + h0 * f[j]
     _fun(t + h0, ystg, p, ws, f1, nch, nf)
@@ -992,7 +997,7 @@ def _initial_step(t, y, f, t_bound, atol, rtol, p, ws, nch, nf, buf, ystg, f1, s
         h1 = max(1e-6, h0 * 1e-3)
     else:
         h1 = (0.01 / max(d1, d2)) ** _DP_INIT_EXPONENT
-    return min(min(100 * h0, h1), t_bound - t)
+    return min(min(100 * h0, h1), span)
 
 
 @njit(**_HOT)
@@ -1267,6 +1272,77 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
             return True, root, gb, capped
         ta, ga, ra = tb, gb, rb
     return False, 0.0, ga, capped
+
+
+@njit(**_HOT)
+def _motion(kind, h, y0, ystep, f0, f1, Q, p, tau):
+    """:func:`formsim.integrate.events.motion_bound` of the accepted step ``[t0, t0 + h]``:
+    ``tau`` (``(n,)``) gets ``Σ_c ||A_c,i||``; returns ``(max tau, margin)``."""
+    n, d = p.n, p.d
+    q = 4 if kind == _QUARTIC else 3
+    top = 0.0
+    scale = 0.0
+    for i in range(n):
+        acc = 0.0
+        for c in range(q):
+            sq = 0.0
+            for k in range(d):
+                j = i * d + k
+                if kind == _QUARTIC:
+                    a = h * Q[c, j]
+                else:  # the cubic Hermite in monomial form, as position_coeffs
+                    dx = ystep[j] - y0[j]
+                    g0 = h * f0[j]
+                    g1 = h * f1[j]
+                    if c == 0:
+                        a = g0
+                    elif c == 1:
+                        a = 3.0 * dx - 2.0 * g0 - g1
+                    else:
+                        a = -2.0 * dx + g0 + g1
+                sq += a * a
+            acc = acc + np.sqrt(sq)
+        tau[i] = acc
+        top = _maximum(top, acc)
+        for k in range(d):
+            scale = _maximum(scale, abs(y0[i * d + k]))
+    return top, _SCREEN_MARGIN * ((1.0 + scale) + top)
+
+
+@njit(**_HOT)
+def _screen(code, g1, y1, p, tau, top, margin):
+    """:func:`~formsim.integrate.events.pair_screen` (codes 2, ``EVENT_COINCIDE``) or
+    :func:`~formsim.integrate.events.obstacle_screen` (code 1): True proves ``g > 0`` on
+    the step's interpolant, from ``g1 = g(t1, y1) > 0`` and the motion bound ``tau``."""
+    n, d = p.n, p.d
+    if code == 1:
+        if g1 - top > margin:
+            return True
+        C, R = p.centers, p.radius
+        for o in range(C.shape[0]):
+            for i in range(n):
+                q = 0.0
+                for k in range(d):
+                    t = y1[i * d + k] - C[o, k]
+                    q += t * t
+                thr = (R[o] + margin) + tau[i]
+                if not q > thr * thr:
+                    return False
+        return True
+    lead = np.sqrt(g1) if code == EVENT_COINCIDE else g1
+    if lead - 2.0 * top > margin:
+        return True
+    dmin = 0.0 if code == EVENT_COINCIDE else p.collision_distance
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.0
+            for k in range(d):
+                t = y1[i * d + k] - y1[j * d + k]
+                s += t * t
+            thr = (dmin + margin) + (tau[i] + tau[j])
+            if not s > thr * thr:
+                return False
+    return True
 
 
 @njit(inline="always", **_JIT)
@@ -1687,15 +1763,15 @@ def _run(
     t_old = t0
     h_last = 0.0
     h_next = 0.0
-    if adaptive and status == OK:
-        if dt_given:
-            h_next = min(dt, max_step)
-        else:
-            h_next = _initial_step(
-                t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp, stk, stf
-            )
+    if adaptive and status == OK:  # never dt: the steps must not depend on the output grid
+        h_next = _initial_step(
+            t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp, stk, stf
+        )
+        if h_next > 0.0:  # the estimate evaluated f once
             nfev += 1
     t_window = t0
+    tau = xb[1]  # the step screen's motion bound (scratch: _extrema_step refills it)
+    top = margin = 0.0
     ctl[2 + slot] = t
     while t < t_end:
         if ctl[0] != 0.0:  # Ctrl-C (or a progress callback that raised)
@@ -1808,13 +1884,19 @@ def _run(
             break
         if adaptive:  # the events, the samples and the extrema read it
             _dense_q(K, Q)
+        if code_obs or code_agt:  # the motion bound of the step screen, shared by both
+            top, margin = _motion(kind, h_last, yold, y, fold, f, Q, p, tau)
         for code in (code_obs, code_agt):
             if code == 0:
                 continue
             g_prev = g_obs if code == 1 else g_agt
-            hit, th, g_end, capped = _locate(
-                code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym, p, ycand, br, st, sd
-            )
+            g1 = _g(code, y, n, d, p.centers, p.radius, p.collision_distance)
+            if g1 > 0.0 and _screen(code, g1, y, p, tau, top, margin):
+                hit, th, g_end, capped = False, 0.0, g1, False  # proven free: no probes
+            else:
+                hit, th, g_end, capped = _locate(
+                    code, t_old, t, y, g_prev, kind, yold, fold, f, Q, tmp, ym, p, ycand, br, st, sd
+                )
             if capped:
                 ncap += 1
             if code == 1:  # g(t, y) at the step end: the next step's g_prev

@@ -151,7 +151,9 @@ def solve(
     rtol, atol
         Error tolerances of adaptive methods.
     dt
-        Step of fixed-step methods; first-step guess of adaptive ones.
+        Step of fixed-step methods. Adaptive ones ignore it: their first step is the
+        estimate of Hairer, Nørsett & Wanner (scipy's ``select_initial_step``), so their
+        steps do not depend on the output interval.
     events
         Terminal events; the first crossing is located by Brent's method on the
         step's dense output and ends the run. Each accepted step checks ``g`` at
@@ -335,11 +337,15 @@ def _solve(
 def _locate(ev: Event, dense, t0: float, t1: float, y1: np.ndarray, g0: float):
     """First crossing of ``ev.g`` in ``(t0, t1]``, as ``((t, y) or None, capped)``.
 
-    ``capped``: the scan ran out of its budget, so part of the step is unproven.
+    ``capped``: the scan ran out of its budget, so part of the step is unproven. A step
+    the event's ``screen`` proves free is not probed (nor counted as capped).
     """
+    g1 = ev.g(t1, y1)
+    if ev.screen is not None and g1 > 0.0 and ev.screen(dense, t0, t1, y1, g1):
+        return None, False  # proven free: the probes and the scan could find nothing
     h = t1 - t0
     probes = [t0 + th * h for th in EVENT_PROBES]
-    values = [ev.g(t, dense(t)) for t in probes] + [ev.g(t1, y1)]
+    values = [ev.g(t, dense(t)) for t in probes] + [g1]
     times = probes + [t1]
     budget = [SCAN_BUDGET, False]  # midpoints left, budget ran out
     ta, ga = t0, g0

@@ -146,7 +146,10 @@ class RungeKutta:
         self.dt = dt
         self._t0 = self.t
         if self.adaptive:
-            self.h = min(dt, max_step) if dt is not None else self._initial_step()
+            # The first step is the stepper's own estimate, never ``dt``: an adaptive run's
+            # steps (and the continuous-time minima taken on them) must not depend on the
+            # output interval (issue 13). ``max_step`` caps it in the step loop.
+            self.h = self._initial_step()
 
     # -- one step ----------------------------------------------------------
     def _rk_step(self, t: float, y: np.ndarray, f: np.ndarray, h: float):
@@ -228,12 +231,23 @@ class RungeKutta:
         self.t, self.y, self.f = t_new, y_new, f_new
 
     def _initial_step(self) -> float:
-        """Hairer, Nørsett & Wanner (1993), II.4: a first step of the right scale."""
+        """Hairer, Nørsett & Wanner (1993), II.4: a first step of the right scale.
+
+        As scipy's ``select_initial_step``, capped by the span. Where the scaled norms
+        overflow (a right-hand side near the float range: ``d1 = inf`` makes the first
+        guess 0, ``d0 = d1 = inf`` NaN) the estimate is 0, below every
+        :func:`step_floor`: the first trial step fails as a step-size collapse
+        (``STEP_UNDERFLOW`` at ``t0``), the run's outcome for a state it cannot step
+        from, with no right-hand side evaluated for the estimate.
+        """
         y, f = self.y, self.f
         scale = self.atol + np.abs(y) * self.rtol
         d0, d1 = _rms(y / scale), _rms(f / scale)
         h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
-        h0 = min(h0, self.t_bound - self.t)
+        span = self.t_bound - self.t
+        if not (h0 > 0.0 and span > 0.0):  # 0 or NaN: the norms overflowed (or no span)
+            return 0.0
+        h0 = min(h0, span)
         with np.errstate(all="ignore"):
             f1 = self.fun(self.t + h0, y + h0 * f)
         self.nfev += 1
@@ -244,7 +258,7 @@ class RungeKutta:
             h1 = max(1e-6, h0 * 1e-3)
         else:
             h1 = (0.01 / max(d1, d2)) ** (1.0 / (self.order + 1))
-        return min(100 * h0, h1, self.t_bound - self.t)
+        return min(100 * h0, h1, span)
 
     # -- dense output ------------------------------------------------------
     def dense_output(self):
