@@ -48,7 +48,15 @@ def _solve(sc, screened: bool):
     y0 = loop.pack(sc.positions, sc.velocities)
     t_eval = output_grid(sc.time.t_final, sc.time.dt)
     sol = solve(
-        loop, t_eval, y0, sc.time.method, dt=sc.time.dt, events=events, extrema=_tracker(sc)
+        loop,
+        t_eval,
+        y0,
+        sc.time.method,
+        rtol=sc.time.rtol,
+        atol=sc.time.atol,
+        dt=sc.time.dt,
+        events=events,
+        extrema=_tracker(sc),
     )
     return sol, t_eval, y0
 
