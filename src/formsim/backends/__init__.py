@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 BACKENDS = ("auto", "numba", "numpy", "sparse")
-#: The protocols the dense engine compiles (``dense.LAW_CODES``; without ``+cbf``).
+#: The protocols the dense engine compiles (``dense.LAW_CODES``), each also with ``+cbf``.
 COMPILED_PROTOCOLS = ("paper", "linear-consensus", "olfati-saber")
 
 
@@ -36,12 +36,12 @@ def compiled_supported(scenario: Scenario) -> str | None:
 
     Compiled: the paper protocol (eq. 16) with a named kernel or a
     :class:`~formsim.model.potentials.UserKernel` whose ``ds`` numba compiles, with or
-    without actuator saturation (``u_max``), methods rk4 and dopri5. A user kernel is
+    without actuator saturation (``u_max``), the rival laws, each with or without the CBF
+    safety filter (``+cbf``, :func:`formsim.backends.filters.cbf_block`), methods rk4 and
+    dopri5. A user kernel is
     compiled here, once per callable (:func:`formsim.backends.filters.user_kernel`).
     """
     p = scenario.protocol
-    if p.cbf:
-        return "the CBF safety filter"
     if p.base not in COMPILED_PROTOCOLS:
         return f"protocol {p.name!r} (only {', '.join(map(repr, COMPILED_PROTOCOLS))} are compiled)"
     if not isinstance(p.kernel, str):

@@ -103,7 +103,18 @@ from ..integrate.extrema import poly_min as _poly_min_py
 from ..integrate.outcomes import CHORD_NOTE, Outcome
 from ..integrate.rk import LAST_STEP_SLACK, MAX_FACTOR, MIN_FACTOR, RK4, SAFETY, DormandPrince
 from ._cache import stamp
-from .filters import SAT_CODES, SAT_NONE, USER_KERNEL, kernel_code, pairs_user, saturate_block
+from .filters import (
+    CBF_COUNT_INFEASIBLE,
+    CBF_COUNT_UNSOLVED,
+    SAT_CODES,
+    SAT_NONE,
+    USER_KERNEL,
+    cbf_block,
+    kernel_code,
+    pairs_user,
+    saturate_block,
+)
+from .qp import cbf_bound_code, cbf_work_size
 
 __all__ = [
     "CompiledParams",
@@ -161,8 +172,10 @@ _AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED)
 
 # slots of the integer / float info vectors filled by the core
 I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF, I_SCAN = range(11)
+# the CBF filter's counts over the run's evaluations (CBFFilter.infeasible, .unsolved)
+I_CBF_INFEASIBLE, I_CBF_UNSOLVED = 11, 12
 F_EVT, F_A, F_B, F_NFT, F_C = range(5)
-_NI, _NF = 11, 5
+_NI, _NF = 13, 5
 
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = SAFETY, MIN_FACTOR, MAX_FACTOR  # rk's step control
 _PROBES = np.array(EVENT_PROBES)
@@ -187,8 +200,11 @@ LAW_CODES = {"paper": 0, "linear-consensus": 1, "olfati-saber": 2}
 LAW_PAPER, LAW_LINEAR_CONSENSUS, LAW_OLFATI_SABER = 0, 1, 2
 
 # Slots of the right-hand-side workspace (_workspace): X (d, n) positions, F (d, n), Fv,
-# Fo (n, d), Vr (1, d), S (1, n) scratch, U (n, d), W (n, 4d) scratch, Lr (2, d).
+# Fo (n, d), Vr (1, d), S (1, n) scratch, U (n, d), W (n, 4d) scratch, Lr (2, d); the CBF
+# filter's (backends/filters.py cbf_block): Un (n, d) the law's input before the filter,
+# its float and int64 work arrays, and its int64 counter (3,) (filters.CBF_COUNT_*).
 WS_X, WS_F, WS_FV, WS_FO, WS_VR, WS_S, WS_U, WS_W, WS_LR = range(9)
+WS_UN, WS_CW, WS_CI, WS_CN = range(9, 13)
 
 #: Where each law leaves its terms (the names of its ``Protocol.terms``) in the
 #: workspace after a right-hand side, ``{law code: ((term name, slot), ...)}``. A term
@@ -204,6 +220,8 @@ WS_X, WS_F, WS_FV, WS_FO, WS_VR, WS_S, WS_U, WS_W, WS_LR = range(9)
 #:                  else 0
 #: WS_U    (n, d)   the rival's own term, as is: ``U[i, k]`` (consensus, olfati-saber)
 #: ======  =======  =================================================================
+#:
+#: With ``+cbf``, ``WS_UN`` holds the law's input (the terms' sum) before the filter.
 TERM_SLOTS = {
     LAW_PAPER: (
         ("formation", WS_F),
@@ -234,9 +252,16 @@ class CompiledParams(NamedTuple):
     ``os_vk``, ``os_cum``, ``os_slope``
     (:meth:`~formsim.protocols.paper.ReferenceVelocityTerm.displacement_knots`).
 
-    The last block (:mod:`formsim.backends.filters`): saturation code ``sat_mode`` (0 none,
-    1 norm, 2 component) with ``u_max`` (m/s²), and ``user_ds``, the compiled ``∂φ/∂s`` of
-    a user kernel (a fixed dummy for the named kernels).
+    The filters' block (:mod:`formsim.backends.filters`): saturation code ``sat_mode`` (0
+    none, 1 norm, 2 component) with ``u_max`` (m/s²), and ``user_ds``, the compiled
+    ``∂φ/∂s`` of a user kernel (a fixed dummy for the named kernels).
+
+    The CBF block (``+cbf``, :class:`formsim.protocols.filters.CBFFilter`, run by
+    :func:`formsim.backends.filters.cbf_block`): ``cbf`` on or off, the filter's
+    ``margin`` (m), ``d_min`` (m; 0: no pair constraints), ECBF gains ``k0``, ``k1``, its
+    input bound ``cbf_u_max`` (m/s²) and bound code ``cbf_bound``
+    (:func:`formsim.backends.qp.cbf_bound_code`). With ``+cbf`` the actuator bound is the
+    filter's and ``sat_mode`` is 0 (``build_protocol`` does not saturate twice).
     """
 
     n: int
@@ -290,6 +315,14 @@ class CompiledParams(NamedTuple):
     sat_mode: int
     u_max: float
     user_ds: object
+    # cbf (backends/filters.py cbf_block): the CBF safety filter's options
+    cbf: bool
+    cbf_margin: float
+    cbf_d_min: float
+    cbf_k0: float
+    cbf_k1: float
+    cbf_u_max: float
+    cbf_bound: int
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -305,23 +338,24 @@ def params_from_scenario(scenario) -> CompiledParams:
     compiled ``ds`` in ``user_ds``). The rivals ``linear-consensus`` and ``olfati-saber``
     are compiled too (:mod:`formsim.backends.rivals`); their constants are read from the
     numpy protocol :func:`~formsim.protocols.build.build_protocol` makes, so that both
-    paths use the same numbers.
+    paths use the same numbers; so are the ``+cbf`` filter's options (``# cbf`` fields).
 
     Raises
     ------
     NotImplementedError
         For anything the compiled backend does not cover, so that the caller falls
-        back to numpy: the ``+cbf`` filter, a user kernel numba cannot compile, or
-        another ``Kernel`` subclass.
+        back to numpy: a user kernel numba cannot compile, or another ``Kernel``
+        subclass.
     """
     from ..model.potentials import get_kernel
 
     p = scenario.protocol
-    if p.name not in LAW_CODES:
+    if p.base not in LAW_CODES:
         raise NotImplementedError(f"compiled backend: protocol {p.name!r} is not compiled")
     act = getattr(scenario, "actuator", None)
     sat_mode, u_max = SAT_NONE, 0.0
-    if act is not None and act.u_max is not None:
+    # +cbf: the bound is the filter's (CBFFilter.u_max), never a saturation besides
+    if act is not None and act.u_max is not None and not p.cbf:
         sat_mode, u_max = SAT_CODES[act.saturation], float(act.u_max)
     try:
         code, user_ds = kernel_code(get_kernel(p.kernel))
@@ -406,7 +440,23 @@ def params_from_scenario(scenario) -> CompiledParams:
         sat_mode,
         u_max,
         user_ds,
+        *_cbf_fields(scenario),
     )
+
+
+def _cbf_fields(scenario) -> tuple:
+    """The ``# cbf`` fields of :class:`CompiledParams`: those of the scenario's
+    :class:`~formsim.protocols.filters.CBFFilter` (``build_protocol``), else off."""
+    if not scenario.protocol.cbf:
+        return (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+    from ..protocols.build import build_protocol
+    from ..protocols.filters import CBFFilter
+
+    f = build_protocol(scenario)
+    assert isinstance(f, CBFFilter)  # build_protocol's +cbf: the filter outermost
+    bound = cbf_bound_code(f.u_max, f.mode)
+    u_max = float(f.u_max) if f.u_max is not None else 0.0
+    return (True, float(f.margin), float(f.d_min), float(f.k0), float(f.k1), u_max, bound)
 
 
 def _rival_fields(scenario, n: int, d: int) -> tuple:
@@ -708,12 +758,20 @@ def _prologue(t, y, X, Vr, p):
             Vr[0, k] = _interp(t, p.ref_times, p.ref_velocity, k)
 
 
+@njit(**_JIT)
 def _workspace(p):
     """Right-hand side scratch: ``X``, ``F``, ``Fv``, ``Fo``, ``Vr``, ``S``, ``U``, ``W``,
-    ``Lr`` (slots ``WS_*``; :data:`TERM_SLOTS` says where each term is). ``U`` and ``W``
-    are zero-size for the paper protocol, which does not use them."""
+    ``Lr``, then the CBF filter's ``Un``, work arrays and counter (slots ``WS_*``;
+    :data:`TERM_SLOTS` says where each term is). ``U`` and ``W`` are zero-size for the
+    paper protocol, which does not use them, and the CBF arrays without ``+cbf``. Compiled,
+    so that :func:`_solve_core` and the series (:mod:`formsim.backends.series`) allocate
+    the same one."""
     n, d = p.n, p.d
     nr = 0 if p.law == LAW_PAPER else n
+    nc, nwf, nwi = 0, 0, 0
+    if p.cbf:
+        nc = n
+        nwf, nwi = cbf_work_size(n, d, p.centers.shape[0], p.cbf_d_min > 0, p.cbf_bound)
     return (
         np.empty((d, n)),
         np.empty((d, n)),
@@ -724,6 +782,10 @@ def _workspace(p):
         np.empty((nr, d)),
         np.empty((nr, 4 * d)),
         np.empty((2, d)),
+        np.empty((nc, d)),
+        np.zeros(nwf),
+        np.zeros(nwi, dtype=np.int64),
+        np.zeros(3, dtype=np.int64),
     )
 
 
@@ -741,6 +803,8 @@ def _rhs_ws(t, y, p, ws, out):
     # filters (backends/filters.py): after the law, over all agents
     if p.sat_mode != SAT_NONE:
         saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
+    if p.cbf:  # one QP over the whole state (pairs couple the agents)
+        cbf_block(y, out, p.n, p.d, p, ws[WS_UN], ws[WS_CW], ws[WS_CI], ws[WS_CN])
 
 
 @njit(parallel=True, **_JIT)
@@ -767,6 +831,8 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
     # filters (backends/filters.py): after the law, over all agents
     if p.sat_mode != SAT_NONE:
         saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
+    if p.cbf:  # one QP over the whole state (pairs couple the agents)
+        cbf_block(y, out, p.n, p.d, p, ws[WS_UN], ws[WS_CW], ws[WS_CI], ws[WS_CN])
 
 
 @njit(inline="always", **_JIT)
@@ -1540,18 +1606,7 @@ def _solve_core(
     m = y0.size
     n, d = p.n, p.d
     nst = 6 if method == 1 else 4
-    nr = 0 if p.law == LAW_PAPER else n
-    ws = (  # as _workspace
-        np.empty((d, n)),
-        np.empty((d, n)),
-        np.empty((n, d)),
-        np.empty((n, d)),
-        np.empty((1, d)),
-        np.empty((1, n)),
-        np.empty((nr, d)),
-        np.empty((nr, 4 * d)),
-        np.empty((2, d)),
-    )
+    ws = _workspace(p)
     mats = (np.zeros((nst + 1, m)), np.zeros((nst, m)), np.zeros((4, m)), np.empty((96, 6)))
     vecs = (
         np.empty(m),
@@ -1611,6 +1666,9 @@ def _solve_core(
         ext_f,
         ext_i,
     )
+    # the CBF filter's counts over every evaluation of the run (zero without +cbf)
+    info_i[I_CBF_INFEASIBLE] = ws[WS_CN][CBF_COUNT_INFEASIBLE]
+    info_i[I_CBF_UNSOLVED] = ws[WS_CN][CBF_COUNT_UNSOLVED]
 
 
 @njit(**_HOT)
@@ -2228,9 +2286,11 @@ def solve_compiled(
     rounding; see the module notes). ``parallel`` (default ``n >= PARALLEL_MIN_AGENTS``)
     evaluates the right-hand side with threads; the result is the same bit for bit.
     With ``loop`` (a ``ClosedLoop``), ``loop.last_nonfinite`` is set as the numpy run
-    would have set it, so that ``loop.diagnose`` words a failure the same way.
-    Ctrl-C stops the run within about one step (KeyboardInterrupt, see :class:`_Watch`),
-    and ``progress(t)`` is called while it runs, from a second on (from another thread).
+    would have set it, so that ``loop.diagnose`` words a failure the same way, and a
+    CBF filter's ``infeasible``/``unsolved`` counts grow as the numpy run's would
+    (:func:`cbf_counts`). Ctrl-C stops the run within about one step (KeyboardInterrupt,
+    see :class:`_Watch`), and ``progress(t)`` is called while it runs, from a second on
+    (from another thread).
 
     Raises
     ------
@@ -2260,7 +2320,20 @@ def solve_compiled(
     _raise_if_interrupted(ii[I_STATUS])
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
+    if loop is not None:
+        cbf_counts(loop.protocol, ii)
     return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps), ext_f, ext_i)
+
+
+def cbf_counts(protocol, info_i) -> None:
+    """Add a compiled run's CBF counts (``info_i``: its info vector) to ``protocol``'s
+    ``infeasible`` and ``unsolved``, as the numpy run's evaluations would have (a
+    :class:`~formsim.protocols.filters.CBFFilter`; any other protocol is left alone)."""
+    from ..protocols.filters import CBFFilter
+
+    if isinstance(protocol, CBFFilter):
+        protocol.infeasible += int(info_i[I_CBF_INFEASIBLE])
+        protocol.unsolved += int(info_i[I_CBF_UNSOLVED])
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,10 @@ Twins of :mod:`formsim.protocols.filters` and of
   (modes ``"norm"`` and ``"component"``), applied to the nominal input that the law left
   in the right-hand side's velocity half. :func:`formsim.backends.dense._rhs_ws` and
   ``_rhs_ws_par`` call it once, after the law, as a post-pass over the agents.
+- :func:`cbf_block`: the CBF safety filter, :meth:`formsim.protocols.filters.CBFFilter.control`
+  for one state, through :func:`formsim.backends.qp.cbf_filter`; the same post-pass slot,
+  over the whole state at once (pair constraints couple the agents). With ``+cbf`` the
+  input bound is the filter's (``CBFFilter.u_max``) and :func:`saturate_block` is not run.
 - :func:`user_kernel` compiles a user kernel's ``ds(s, h)`` into a numba ``cfunc`` of
   signature ``float64(float64, float64)``, a first-class function
   (``numba.types.FunctionType``) carried in :class:`~formsim.backends.dense.CompiledParams`;
@@ -34,6 +38,7 @@ from numba.extending import overload
 
 from ..model.potentials import KERNEL_CODES, KERNELS, UserKernel
 from ._cache import stamp
+from .qp import CBF_INFEASIBLE, CBF_OK, CBF_UNSOLVED, cbf_filter
 
 __all__ = [
     "SAT_NONE",
@@ -46,6 +51,10 @@ __all__ = [
     "user_kernel",
     "no_user_kernel",
     "saturate_block",
+    "cbf_block",
+    "CBF_COUNT_INFEASIBLE",
+    "CBF_COUNT_UNSOLVED",
+    "CBF_COUNT_LAST",
     "pairs_user",
 ]
 
@@ -257,6 +266,58 @@ def saturate_block(out, n, d, u_max, mode):
         scale = r if (r != r or r < 1.0) else 1.0
         for k in range(d):
             out[b + k] = out[b + k] * scale
+
+
+#: Entries of :func:`cbf_block`'s counter ``count`` (int64, 3): the evaluations whose
+#: conditions could not all hold (``CBFFilter.infeasible``), those whose relaxed QP failed
+#: too (``CBFFilter.unsolved``), and the status of the last evaluation
+#: (:data:`formsim.backends.qp.CBF_OK`, ...).
+CBF_COUNT_INFEASIBLE, CBF_COUNT_UNSOLVED, CBF_COUNT_LAST = 0, 1, 2
+
+
+@njit(**_HOT)
+def cbf_block(y, out, n, d, p, un, work, iwork, count):
+    """The CBF filter in place on ``out[n d:]``: the law's input there is ``u_nom``.
+
+    ``y`` is the flat state ``[x.ravel(), v.ravel()]``; ``p`` the
+    :class:`~formsim.backends.dense.CompiledParams` (obstacles ``centers``, ``radius`` and
+    the ``cbf_*`` fields: ``CBFFilter``'s ``margin``, ``d_min``, ``k0``, ``k1``, ``u_max``
+    and the bound code of :func:`formsim.backends.qp.cbf_bound_code`). ``un`` ``(n, d)``
+    receives a copy of ``u_nom``; ``work``, ``iwork`` are the filter's scratch
+    (:func:`formsim.backends.qp.cbf_work_size`). ``count`` is updated as
+    ``CBFFilter.infeasible`` / ``unsolved`` are (:data:`CBF_COUNT_INFEASIBLE`, ...).
+    """
+    nd = n * d
+    for i in range(n):
+        for k in range(d):
+            un[i, k] = out[nd + i * d + k]
+    x = y[:nd].reshape((n, d))
+    v = y[nd : 2 * nd].reshape((n, d))
+    u = out[nd : 2 * nd].reshape((n, d))
+    status = cbf_filter(
+        x,
+        v,
+        un,
+        p.centers,
+        p.radius,
+        p.cbf_margin,
+        p.cbf_d_min,
+        p.cbf_k0,
+        p.cbf_k1,
+        p.cbf_u_max,
+        p.cbf_bound,
+        u,
+        work,
+        iwork,
+    )
+    if status == CBF_INFEASIBLE or status == CBF_UNSOLVED:
+        count[CBF_COUNT_INFEASIBLE] += 1
+    if status == CBF_UNSOLVED:
+        count[CBF_COUNT_UNSOLVED] += 1
+    count[CBF_COUNT_LAST] = status
+    if status != CBF_OK and status != CBF_INFEASIBLE and status != CBF_UNSOLVED:
+        for j in range(nd, 2 * nd):  # the work arrays were too small: no input at all
+            out[j] = np.nan
 
 
 # Every cached kernel above is keyed on all the compiled sources (backends._cache).
