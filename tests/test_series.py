@@ -54,6 +54,78 @@ def test_compiled_series_equals_numpy(name):
             np.testing.assert_allclose(have, want, rtol=0, atol=1e-10 * scale, err_msg=key)
 
 
+def _crossing(name, saturated=True, **time):
+    """``saturated-crossing`` (4 agents, 3 obstacles, a reference schedule, ``u_max``)
+    under the law ``name``, its saturation kept or dropped."""
+    d = load_scenario("saturated-crossing").to_dict()
+    d["protocol"]["name"] = name
+    if not saturated:
+        d.pop("actuator", None)
+    d["time"] = {**d["time"], "t_final": 12.0, **time}
+    return scenario_from_dict(d)
+
+
+FILTERED = {
+    "linear-consensus": ("linear-consensus", False),
+    "olfati-saber": ("olfati-saber", False),
+    "paper saturated": ("paper", True),
+    "olfati-saber saturated": ("olfati-saber", True),
+    "paper+cbf": ("paper+cbf", True),  # the filter's u_max
+    "linear-consensus+cbf": ("linear-consensus+cbf", False),
+    "olfati-saber+cbf": ("olfati-saber+cbf", True),
+}
+
+
+@pytest.mark.parametrize("case", FILTERED)
+def test_compiled_series_of_rivals_and_filters_equals_numpy(case):
+    name, saturated = FILTERED[case]
+    sc = _crossing(name, saturated)
+    assert supported(sc)
+    r = fs.simulate(sc, backend="numba")
+    protocol = ClosedLoop(sc).protocol
+    filtered = saturated or "+cbf" in name
+    ref = series_numpy(sc, protocol, r.t, r.x, r.v, filtered)
+    flags = np.ones(r.t.size, dtype=bool)
+    got = series_compiled(sc, r.t, r.x, r.v, infeasible=flags)
+    assert list(got.u_terms) == list(ref.u_terms)
+    assert (got.u is got.u_nominal) == (not filtered)
+    if saturated:
+        assert np.abs(ref.u - ref.u_nominal).max() > 1e-3  # the bound acted
+    for (key, want), (_, have) in zip(_fields(ref), _fields(got), strict=True):
+        want, have = np.asarray(want), np.asarray(have)
+        assert want.shape == have.shape, key
+        if want.dtype == bool:
+            np.testing.assert_array_equal(have, want, err_msg=key)
+        else:
+            scale = max(1.0, float(np.abs(want).max(initial=0.0)))
+            np.testing.assert_allclose(have, want, rtol=0, atol=1e-10 * scale, err_msg=key)
+    # the samples where the filter was infeasible: CBFFilter.infeasible's count
+    assert flags.sum() == getattr(protocol, "infeasible", 0)
+
+
+def test_compiled_series_flags_the_infeasible_samples():
+    """States where the CBF conditions contradict the bound (agents rushing at an
+    obstacle, u_max = 2) or cannot change (coincident agents): each flagged sample is one
+    that CBFFilter counts infeasible, and the inputs still agree."""
+    sc = _crossing("paper+cbf")
+    rng = np.random.default_rng(np.random.SeedSequence(29))
+    T = 12
+    x = np.array([29.0, 16.0]) + rng.normal(scale=0.3, size=(T, sc.n, 2))
+    v = rng.normal(scale=4.0, size=(T, sc.n, 2)) - np.array([6.0, 0.0])
+    x[::3, 1] = x[::3, 0]
+    v[::3, 1] = v[::3, 0]
+    t = np.linspace(0.0, 5.0, T)
+    protocol = ClosedLoop(sc).protocol
+    ref = series_numpy(sc, protocol, t, x, v, True)
+    flags = np.zeros(T, dtype=bool)
+    got = series_compiled(sc, t, x, v, infeasible=flags)
+    assert 0 < flags.sum() == protocol.infeasible
+    for key in ("u", "u_nominal", "lyapunov_rate", "control_norm2"):
+        want, have = getattr(ref, key), getattr(got, key)
+        scale = max(1.0, float(np.abs(want[np.isfinite(want)]).max()))  # NaN: coincident
+        np.testing.assert_allclose(have, want, rtol=0, atol=1e-10 * scale, err_msg=key)
+
+
 def test_series_then_metrics_equals_compute_metrics():
     sc = load_scenario("paper-b", overrides={"time.t_final": 6.0})
     r = fs.simulate(sc, backend="numpy")

@@ -199,12 +199,19 @@ def _first_overflow(series: Series, v):
 
 
 def _series(scenario, protocol, t, x, v, filtered: bool, engine: str) -> Series:
-    """The run's :class:`Series`: compiled where the run was and the law is, else numpy."""
-    if engine == "numba" and not filtered:
+    """The run's :class:`Series`: compiled where the run was and the law is, else numpy.
+
+    Either way a CBF filter's ``infeasible`` grows by the samples where it was infeasible.
+    """
+    if engine == "numba":
         from .backends import series as _compiled_series
 
         if _compiled_series.supported(scenario):
-            return _compiled_series.series_compiled(scenario, t, x, v)
+            flags = np.zeros(t.shape[0], dtype=bool)
+            series = _compiled_series.series_compiled(scenario, t, x, v, infeasible=flags)
+            if isinstance(protocol, CBFFilter):
+                protocol.infeasible += int(flags.sum())
+            return series
     return series_numpy(scenario, protocol, t, x, v, filtered)
 
 
@@ -436,7 +443,15 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int, final: b
     are packaged as by :func:`simulate`.
     """
     from .backends import series as _compiled_series
-    from .backends.dense import I_BAD, I_SCAN, OK, params_from_scenario, solve_batch_compiled
+    from .backends.dense import (
+        I_BAD,
+        I_CBF_INFEASIBLE,
+        I_SCAN,
+        OK,
+        cbf_counts,
+        params_from_scenario,
+        solve_batch_compiled,
+    )
 
     tc = scenario.time
     t_eval = output_grid(tc.t_final, tc.dt)
@@ -478,6 +493,11 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int, final: b
                         int(bs.info_i[k, I_SCAN]),
                         bs.extrema(k),
                     )
+                    if scenario.protocol.cbf:  # as _package
+                        metrics["cbf_infeasible_evaluations"] = int(bs.info_i[k, I_CBF_INFEASIBLE])
+                        metrics["cbf_infeasible_samples"] = int(
+                            np.count_nonzero(scal[k, :n_out, 8])
+                        )
                     y = bs.trajectories[k, n_out - 1]
                     xf = y[:m].reshape(scenario.n, scenario.dim).copy()
                     vf = y[m:].reshape(scenario.n, scenario.dim).copy()
@@ -487,6 +507,7 @@ def _batch_compiled(scenario: Scenario, runs: list, x0, v0, block: int, final: b
             nonfinite = bs.last_nonfinite(k)
             if nonfinite is not None:
                 loop.last_nonfinite = nonfinite
+            cbf_counts(loop.protocol, bs.info_i[k])
             yield _package(runs[lo + k], loop, bs.solution(k), wall, "numba")
 
 

@@ -2318,11 +2318,28 @@ def solve_compiled(
     args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True, ext_f, ext_i)
     _WATCH.call(_solve_one, args, ctl, progress)
     _raise_if_interrupted(ii[I_STATUS])
+    _count_start(p, t_eval[0], y0[None, :], ii[None, :])
     if loop is not None and ii[I_NF]:
         loop.last_nonfinite = (float(ff[F_NFT]), nf[2:].copy())
     if loop is not None:
         cbf_counts(loop.protocol, ii)
     return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps), ext_f, ext_i)
+
+
+def _count_start(p, t0, Y0, ii) -> None:
+    """Add to each run's CBF counts (rows of ``ii``) the filter's status at its start
+    ``Y0`` (rows): the numpy driver evaluates ``f(t0, y0)`` twice (its finite check, then
+    the stepper's own start) where the compiled loop evaluates it once, and
+    ``CBFFilter.infeasible`` counts both."""
+    if not p.cbf:
+        return
+    ws = _workspace(p)
+    out = np.empty(Y0.shape[-1])
+    for b in range(ii.shape[0]):
+        before = ws[WS_CN].copy()
+        _rhs_ws(float(t0), np.ascontiguousarray(Y0[b]), p, ws, out)
+        ii[b, I_CBF_INFEASIBLE] += ws[WS_CN][CBF_COUNT_INFEASIBLE] - before[CBF_COUNT_INFEASIBLE]
+        ii[b, I_CBF_UNSOLVED] += ws[WS_CN][CBF_COUNT_UNSOLVED] - before[CBF_COUNT_UNSOLVED]
 
 
 def cbf_counts(protocol, info_i) -> None:
@@ -2460,6 +2477,7 @@ def solve_batch_compiled(
     args += (int(max_steps), p, out, ke, ylast, evy, nf, ii, ff, ctl, ext_f, ext_i)
     _WATCH.call(_solve_batch, args, ctl)
     _raise_if_interrupted(ii[:, I_STATUS])
+    _count_start(p, t_eval[0], Y0, ii)
     status = ii[:, I_STATUS].copy()
     n_out = ii[:, I_NOUT].copy()
     is_event = np.isin(status, (EVENT_OBSTACLE, EVENT_AGENTS, EVENT_COINCIDE))

@@ -1,17 +1,24 @@
 """Compiled (numba) per-sample series of a run: the twin of :func:`formsim.metrics.series_numpy`.
 
 At every stored sample the terms come from :mod:`formsim.backends.dense`'s right-hand side
-(:func:`~formsim.backends.dense._rhs_ws`) on a per-thread workspace, whose slots hold the
-paper's terms (``F``: the formation sum of eq. 10 without its sign, ``Fv``: the velocity
-sum of eq. 11, ``Fo``: the obstacle sum of eq. 15, ``Vr``: ``v_ref(t)``) and whose output
-holds ``u``. :func:`_read_terms` is the one place that maps slots to terms, so another
-law of the right-hand side needs one edit there. Then ``V`` of eq. (17), ``dV/dt`` and the
-per-sample errors, distances and clearances of :class:`formsim.metrics.Series` follow in
-the same pass, allocation-free per sample; ``prange`` runs over samples (one run) or over
-runs (:func:`batch_series`).
+(:func:`~formsim.backends.dense._rhs_ws`) on a per-thread workspace
+(:func:`~formsim.backends.dense._workspace`), whose slots hold each law's terms
+(:data:`~formsim.backends.dense.TERM_SLOTS`: for the paper protocol ``F``, the formation sum
+of eq. 10 without its sign, ``Fv``, the velocity sum of eq. 11, ``Fo``, the obstacle sum of
+eq. 15, ``Vr``, ``v_ref(t)``; for a rival its own term ``U``, and linear consensus's
+obstacle and reference terms) and whose output holds the applied ``u``, after the
+saturation or CBF post-pass. :func:`_read_terms` is the one place that maps slots to
+terms. ``u_nominal`` is the terms' sum (``Protocol.control_terms``); without a filter it is
+the output itself. Then ``V`` of eq. (17) (every law is measured by the paper's ``V``),
+``dV/dt`` and the per-sample errors, distances and clearances of
+:class:`formsim.metrics.Series` follow in the same pass, allocation-free per sample;
+``prange`` runs over samples (one run) or over runs (:func:`batch_series`). For ``dV/dt``
+of a rival the paper's formation (and, for Olfati-Saber, obstacle) sums are evaluated
+beside its terms, as :func:`formsim.metrics.series_numpy` does. With ``+cbf`` each sample
+also says whether the filter was infeasible there (``CBFFilter.infeasible``), for the
+metric ``cbf_infeasible_samples``.
 
-Supported: the paper protocol, with or without its reference term, without filters (what
-the dense engine integrates); anything else takes the numpy series. Sums run in index
+Supported: whatever the dense engine integrates (:func:`supported`). Sums run in index
 order, so values agree with the numpy reference to rounding (``tests/test_series.py``
 pins them to 1e-10), and a run's values do not depend on threads or on the batch it is in.
 """
@@ -24,77 +31,134 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from .dense import _HOT, _JIT, params_from_scenario
+from . import rivals as _rivals
+from .dense import (
+    _HOT,
+    _JIT,
+    LAW_CODES,
+    LAW_LINEAR_CONSENSUS,
+    LAW_OLFATI_SABER,
+    LAW_PAPER,
+    TERM_SLOTS,
+    WS_CN,
+    WS_F,
+    WS_FO,
+    WS_FV,
+    WS_S,
+    WS_U,
+    WS_VR,
+    WS_X,
+    _formation_block,
+    _workspace,
+    params_from_scenario,
+)
 from .dense import _rhs_ws as _rhs
+from .filters import CBF_COUNT_LAST, SAT_NONE
+from .qp import CBF_OK
 
 __all__ = ["supported", "term_names", "series_compiled", "batch_series"]
 
-# Workspace slots of dense._rhs_ws (see dense._workspace): X, F, Fv, Fo, Vr, S.
-_X, _F, _FV, _FO, _VR = 0, 1, 2, 3, 4
+_X = WS_X
 
 
 def supported(scenario) -> bool:
-    """Whether :func:`series_compiled` covers the scenario's law (the paper protocol,
-    with or without its reference term, no saturation or CBF filter, a built-in kernel)."""
+    """Whether :func:`series_compiled` covers the scenario's law: every law the dense
+    engine compiles (:func:`formsim.backends.compiled_supported`, whatever the method),
+    with or without saturation or the CBF filter."""
     from . import compiled_supported
 
-    if scenario.protocol.name != "paper" or scenario.actuator.u_max is not None:
-        return False  # rivals, saturation, CBF: the numpy series for now
     why = compiled_supported(scenario)
     return why is None or why.startswith("method")
 
 
 def term_names(scenario) -> tuple[str, ...]:
-    """The names of the terms :func:`_read_terms` fills, in order (as ``Protocol.terms``)."""
-    base = ("formation", "velocity", "obstacle")
-    return base + (("reference",) if scenario.reference is not None else ())
+    """The names of the terms :func:`_read_terms` fills, in order (as ``Protocol.terms``):
+    :data:`~formsim.backends.dense.TERM_SLOTS` of the law, ``reference`` only where the
+    scenario has one."""
+    slots = TERM_SLOTS[LAW_CODES[scenario.protocol.base]]
+    return tuple(name for name, _ in slots if name != "reference" or scenario.reference is not None)
 
 
-@njit(**_JIT)
-def _new_workspace(n, d):
-    """As :func:`formsim.backends.dense._workspace`, inside compiled code (one per thread)."""
-    return (
-        np.empty((d, n)),
-        np.empty((d, n)),
-        np.empty((n, d)),
-        np.empty((n, d)),
-        np.empty((1, d)),
-        np.empty((1, n)),
-    )
+@njit(inline="always", **_JIT)
+def _reference_term(p, y, Vr, i, c):
+    """The reference term ``-k_r (v_i - v_ref)`` of agent ``i``, component ``c`` (0 off
+    its agents), as the right-hand sides add it."""
+    if p.ref_mask[i]:
+        return -p.ref_gain * (y[p.n * p.d + i * p.d + c] - Vr[0, c])
+    return 0.0
 
 
 @njit(inline="always", **_JIT)
 def _read_terms(p, y, ws, out, terms, k):
-    """Each term of the paper protocol at one sample into ``terms[j, k]`` (``(n, d)``).
+    """Each term of the law ``p.law`` at one sample into ``terms[j, k]`` (``(n, d)``), in
+    the order of :data:`~formsim.backends.dense.TERM_SLOTS` (:func:`term_names`).
 
-    ``j``: 0 formation ``-F`` (eq. 10), 1 velocity ``-Fv`` (eq. 11), 2 obstacle ``-Fo``
+    Paper: 0 formation ``-F`` (eq. 10), 1 velocity ``-Fv`` (eq. 11), 2 obstacle ``-Fo``
     (eq. 15), 3 the reference term ``-k_r (v_i - v_ref)`` on its agents (a departure), as
-    :func:`formsim.backends.dense._local_block` adds them. ``out`` (``f(t, y)``) is not
-    needed for these terms; it is the slot a post-pass law (saturation, CBF) writes.
+    :func:`formsim.backends.dense._local_block` adds them. Linear consensus: 0 its
+    consensus term ``U``, 1 the paper's obstacle term ``-Fo``, 2 the reference term.
+    Olfati-Saber: 0 its whole input ``U``. ``out`` (``f(t, y)``) is not needed for these
+    terms; it is the slot a post-pass (saturation, CBF) writes.
     :func:`_is_gradient` says which of them are ``-∇_x V``.
     """
     n, d = p.n, p.d
-    nd = n * d
-    F, Fv, Fo, Vr = ws[_F], ws[_FV], ws[_FO], ws[_VR]
-    ref = terms.shape[0] > 3
-    mgain = -p.ref_gain
+    F, Fv, Fo, Vr, U = ws[WS_F], ws[WS_FV], ws[WS_FO], ws[WS_VR], ws[WS_U]
+    nterm = terms.shape[0]
     for i in range(n):
         for c in range(d):
-            terms[0, k, i, c] = -F[c, i]
-            terms[1, k, i, c] = -Fv[i, c]
-            terms[2, k, i, c] = -Fo[i, c]
-            if ref:
-                if p.ref_mask[i]:
-                    terms[3, k, i, c] = mgain * (y[nd + i * d + c] - Vr[0, c])
-                else:
-                    terms[3, k, i, c] = 0.0
+            if p.law == LAW_PAPER:
+                terms[0, k, i, c] = -F[c, i]
+                terms[1, k, i, c] = -Fv[i, c]
+                terms[2, k, i, c] = -Fo[i, c]
+                if nterm > 3:
+                    terms[3, k, i, c] = _reference_term(p, y, Vr, i, c)
+            elif p.law == LAW_LINEAR_CONSENSUS:
+                terms[0, k, i, c] = U[i, c]
+                terms[1, k, i, c] = -Fo[i, c]
+                if nterm > 2:
+                    terms[2, k, i, c] = _reference_term(p, y, Vr, i, c)
+            else:
+                terms[0, k, i, c] = U[i, c]
 
 
 @njit(inline="always", **_JIT)
 def _is_gradient(p, j):
-    """Whether term ``j`` of :func:`_read_terms` is ``-∇_x V`` of eq. (17) (formation and
-    obstacle): ``dV/dt`` sums the others (:class:`formsim.metrics.Series`)."""
-    return j == 0 or j == 2
+    """Whether term ``j`` of :func:`_read_terms` is ``-∇_x V`` of eq. (17): the paper's
+    formation and obstacle terms (linear consensus carries the latter); ``dV/dt`` sums the
+    others (:class:`formsim.metrics.Series`)."""
+    if p.law == LAW_PAPER:
+        return j == 0 or j == 2
+    if p.law == LAW_LINEAR_CONSENSUS:
+        return j == 1
+    return False
+
+
+@njit(inline="always", **_JIT)
+def _rival_gradient(t, y, p, ws):
+    """For a rival: positions into ``X``, and the sums of the paper's ``-∇_x V`` terms that
+    its law lacks, which ``dV/dt`` takes off (:func:`formsim.metrics.series_numpy`): the
+    formation sum ``F`` (eq. 10) and, for Olfati-Saber, the obstacle sum ``Fo`` (eq. 15)."""
+    n, d = p.n, p.d
+    X = ws[WS_X]
+    for i in range(n):
+        for c in range(d):
+            X[c, i] = y[i * d + c]
+    _formation_block(0, n, X, ws[WS_F], ws[WS_S], p)
+    if p.law == LAW_OLFATI_SABER:
+        for i in range(n):
+            _rivals._obstacle_sum(i, y, p, ws[WS_FO])
+
+
+@njit(inline="always", **_JIT)
+def _missing_gradient(p, ws, i, c):
+    """``-g`` for the paper's ``-∇_x V`` terms the law lacks (see :func:`_rival_gradient`),
+    agent ``i``, component ``c``: what ``dV/dt`` adds besides the law's own terms."""
+    if p.law == LAW_PAPER:
+        return 0.0
+    g = ws[WS_F][c, i]
+    if p.law == LAW_OLFATI_SABER:
+        g = g + ws[WS_FO][i, c]
+    return g
 
 
 @njit(inline="always", **_JIT)
@@ -132,16 +196,21 @@ def _obstacle_u(gamma, r2, big_r2, q):
 
 
 @njit(**_HOT)
-def _sample(t, y, p, ws, out, mean, terms, kt, unom, ku, scal, clear, inside, kr):
-    """One sample: the right-hand side, its terms into ``terms[:, kt]``, ``u`` into
-    ``unom[ku]``, and into ``scal[kr]``: V, dV/dt, formation error, velocity
-    disagreement, min pair distance, Σ||u_i||², max ||u_i||, finite (0/1); per obstacle
-    the clearance into ``clear[kr]``; the detection-zone flag into ``inside[kr]``.
-    ``ws``, ``out`` and ``mean`` (``(d,)``) are scratch."""
+def _sample(t, y, p, ws, out, mean, terms, kt, unom, uapp, ku, scal, clear, inside, kr):
+    """One sample: the right-hand side, its terms into ``terms[:, kt]``, ``u_nominal``
+    into ``unom[ku]`` and the applied ``u`` into ``uapp[ku]`` (when filtered; else
+    ``uapp`` is not written), and into ``scal[kr]``: V, dV/dt, formation error, velocity
+    disagreement, min pair distance, Σ||u_i||², max ||u_i|| (of the applied ``u``),
+    finite (0/1), the CBF filter infeasible here (0/1); per obstacle the clearance into
+    ``clear[kr]``; the detection-zone flag into ``inside[kr]``. ``ws``, ``out`` and
+    ``mean`` (``(d,)``) are scratch."""
     n, d = p.n, p.d
     nd = n * d
     _rhs(t, y, p, ws, out)
     _read_terms(p, y, ws, out, terms, kt)
+    if p.law != LAW_PAPER:
+        _rival_gradient(t, y, p, ws)
+    filtered = p.cbf or p.sat_mode != SAT_NONE
     nterm = terms.shape[0]
     X = ws[_X]  # positions, X[c, i]
     finite = True
@@ -151,7 +220,6 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, ku, scal, clear, inside, kr
         big = 0.0
         for c in range(d):
             u = out[nd + i * d + c]
-            unom[ku, i, c] = u
             finite = finite and math.isfinite(u)
             ss += u * u
             big = max(big, abs(u))
@@ -160,6 +228,17 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, ku, scal, clear, inside, kr
                 finite = finite and math.isfinite(terms[j, kt, i, c])
                 if not _is_gradient(p, j):
                     part = part + terms[j, kt, i, c]
+            part = part + _missing_gradient(p, ws, i, c)
+            if filtered:  # u_nominal: the terms' sum, in their order (control_terms)
+                un = terms[0, kt, i, c]
+                for j in range(1, nterm):
+                    un = un + terms[j, kt, i, c]
+                finite = finite and math.isfinite(un)
+                unom[ku, i, c] = un
+                uapp[ku, i, c] = u
+                part = part + (u - un)
+            else:
+                unom[ku, i, c] = u
             rate += y[nd + i * d + c] * part
         un2 += ss
         norm = math.sqrt(ss)
@@ -265,42 +344,43 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, ku, scal, clear, inside, kr
     scal[kr, 5] = un2
     scal[kr, 6] = umax
     scal[kr, 7] = 1.0 if finite else 0.0
+    scal[kr, 8] = 1.0 if (p.cbf and ws[WS_CN][CBF_COUNT_LAST] != CBF_OK) else 0.0
     inside[kr] = zone
 
 
-_NSCAL = 8
+_NSCAL = 9
 
 
 @njit(**_HOT)
-def _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, keep):
-    """Samples ``lo <= k < hi`` of one run; the terms and ``u`` go to row ``k`` if ``keep``,
-    else to row 0 of ``terms`` and ``unom`` (scratch)."""
+def _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, uapp, scal, clear, inside, keep):
+    """Samples ``lo <= k < hi`` of one run; the terms and inputs go to row ``k`` if
+    ``keep``, else to row 0 of ``terms``, ``unom`` and ``uapp`` (scratch)."""
     for k in range(lo, hi):
         kt = k if keep else 0
-        _sample(t[k], Y[k], p, ws, out, mean, terms, kt, unom, kt, scal, clear, inside, k)
+        _sample(t[k], Y[k], p, ws, out, mean, terms, kt, unom, uapp, kt, scal, clear, inside, k)
 
 
 @njit(**_JIT)
-def _series_serial(t, Y, p, terms, unom, scal, clear, inside):
+def _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside):
     """Every sample of one run, in one thread."""
-    ws = _new_workspace(p.n, p.d)
+    ws = _workspace(p)
     out = np.empty(Y.shape[1])
     mean = np.empty(p.d)
-    _samples(0, t.size, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
+    _samples(0, t.size, t, Y, p, ws, out, mean, terms, unom, uapp, scal, clear, inside, True)
 
 
 @njit(parallel=True, **_JIT)
-def _series_par(t, Y, p, terms, unom, scal, clear, inside, nchunks):
+def _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, nchunks):
     """Every sample of one run, ``prange`` over chunks of samples (a workspace each)."""
     T = t.size
     cs = (T + nchunks - 1) // nchunks
     for c in prange(nchunks):
         lo = min(T, c * cs)
         hi = min(T, lo + cs)
-        ws = _new_workspace(p.n, p.d)
+        ws = _workspace(p)
         out = np.empty(Y.shape[1])
         mean = np.empty(p.d)
-        _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, scal, clear, inside, True)
+        _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, uapp, scal, clear, inside, True)
 
 
 @njit(parallel=True, **_JIT)
@@ -308,14 +388,14 @@ def _series_batch(t, Y, n_out, p, nterm, scal, clear, inside):
     """Runs ``b`` of trajectories ``Y[b]`` (``n_out[b]`` samples), ``prange`` over runs;
     the terms and ``u`` go to per-run scratch (not kept)."""
     for b in prange(Y.shape[0]):
-        ws = _new_workspace(p.n, p.d)
+        ws = _workspace(p)
         out = np.empty(Y.shape[2])
         terms = np.empty((nterm, 1, p.n, p.d))
         unom = np.empty((1, p.n, p.d))
+        uapp = np.empty((1, p.n, p.d))
         mean = np.empty(p.d)
-        _samples(
-            0, n_out[b], t, Y[b], p, ws, out, mean, terms, unom, scal[b], clear[b], inside[b], False
-        )
+        sb, cb, ib = scal[b], clear[b], inside[b]
+        _samples(0, n_out[b], t, Y[b], p, ws, out, mean, terms, unom, uapp, sb, cb, ib, False)
 
 
 #: Samples × agents² from which one run's series is shared among threads: below it the
@@ -328,7 +408,7 @@ def _threads(work: int) -> int:
     return max(1, min(work, 2 * nth))
 
 
-def series_compiled(scenario, t, x, v, params=None):
+def series_compiled(scenario, t, x, v, params=None, infeasible=None):
     """The :class:`formsim.metrics.Series` of stored samples, compiled.
 
     Parameters
@@ -339,6 +419,9 @@ def series_compiled(scenario, t, x, v, params=None):
     x, v : ndarray, shape (T, n, d)
     params : CompiledParams, optional
         :func:`formsim.backends.dense.params_from_scenario` of ``scenario``, if at hand.
+    infeasible : ndarray of bool, shape (T,), optional
+        Filled with whether the CBF filter was infeasible at each sample (as
+        ``CBFFilter.infeasible`` counts them; all False without ``+cbf``).
 
     Returns
     -------
@@ -356,17 +439,21 @@ def series_compiled(scenario, t, x, v, params=None):
     names = term_names(scenario)
     terms = np.empty((len(names), T, n, d))
     unom = np.empty((T, n, d))
+    filtered = p.cbf or p.sat_mode != SAT_NONE
+    uapp = np.empty((T, n, d)) if filtered else unom
     scal = np.empty((T, _NSCAL))
     clear = np.empty((T, p.centers.shape[0]))
     inside = np.empty(T, dtype=np.bool_)
     if T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
-        _series_par(t, Y, p, terms, unom, scal, clear, inside, _threads(T))
+        _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, _threads(T))
     else:
-        _series_serial(t, Y, p, terms, unom, scal, clear, inside)
+        _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside)
+    if infeasible is not None:
+        infeasible[...] = scal[:, 8] != 0.0
     return Series(
         dict(zip(names, terms, strict=True)),
         unom,
-        unom,
+        uapp,
         scal[:, 0].copy(),
         scal[:, 1].copy(),
         formation_error=scal[:, 2].copy(),
@@ -395,9 +482,10 @@ def batch_series(scenario, t, Y, n_out, params=None):
 
     Returns
     -------
-    scal : ndarray, shape (B, T, 8)
+    scal : ndarray, shape (B, T, 9)
         Per sample: V, dV/dt, formation error, velocity disagreement, min pair distance,
-        Σ||u_i||², max ||u_i||, finite (1.0/0.0); rows past ``n_out[b]`` are unset.
+        Σ||u_i||², max ||u_i||, finite (1.0/0.0), the CBF filter infeasible (1.0/0.0);
+        rows past ``n_out[b]`` are unset.
     clear : ndarray, shape (B, T, m)
     inside : ndarray of bool, shape (B, T)
     """
