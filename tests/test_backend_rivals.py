@@ -148,14 +148,13 @@ def test_rivals_are_compiled_and_auto_picks_numba():
         assert compiled_supported(sc) is None
         assert select_backend(sc, "auto") == "numba"
         assert C.params_from_scenario(sc).law == C.LAW_CODES[name]
-        assert "filter" in compiled_supported(sc.replace_protocol(f"{name}+cbf"))
+        assert compiled_supported(sc.replace_protocol(f"{name}+cbf")) is None  # +cbf compiled
     # A saturated rival is compiled too: the law, then the saturation post-pass.
     sat = load_scenario("saturated-crossing").replace_protocol("olfati-saber")
     assert compiled_supported(sat) is None
     p = C.params_from_scenario(sat)
     assert p.law == C.LAW_CODES["olfati-saber"] and p.sat_mode != 0
-    with pytest.raises(NotImplementedError):
-        C.params_from_scenario(_crossing("linear-consensus").replace_protocol("paper+cbf"))
+    assert C.params_from_scenario(_crossing("linear-consensus").replace_protocol("paper+cbf")).cbf
 
 
 def test_a_saturated_rival_compiled_equals_numpy():
