@@ -208,7 +208,12 @@ def test_paper_runs_match(name, method, t_final):
 @pytest.mark.parametrize("method", ["rk4", "dopri5"])
 def test_tetra_3d_with_reference_schedule(tetra, method):
     comp, ref, _, _ = _pair(tetra, method, 0.01, 3.0)
-    _assert_same_run(comp, ref)
+    # The schedule's knots are kinks of u. With dopri5's first step from the standard
+    # estimate (no longer the output interval), the steps that straddle the knot at
+    # t = 2 s carry the engines' rounding difference to 1.4e-9 (same step counts,
+    # measured); the numpy reference moved by one ulp parts by as much at a knot
+    # (tests/test_backend_rivals.py). Away from knots the runs agree to 1e-10.
+    _assert_same_run(comp, ref, tol=1e-10 if method == "rk4" else 5e-9)
 
 
 def test_graph_pairs_rk4_and_log_inverse_dopri5():

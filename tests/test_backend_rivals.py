@@ -325,11 +325,14 @@ def _assert_same_run(comp, ref, tol=1e-10):
 # at t = 2.49 s: there the ulp-moved reference parts by 5e-12 m, the compiled run by
 # 2e-10 m (from 2e-13 m at 1.5 s). So the dopri5 runs here are the first 10 s of the
 # crossing, a start next to obstacles[0] and the first 2.2 s of the tetrahedron, those
-# two without a schedule.
+# two without a schedule. Since dopri5's first step no longer is the output interval
+# (the standard estimate: the minima must not depend on dt), the step that straddles the
+# crossing's first knot (t = 3 s) flips for Olfati-Saber (2e-9 m after it, measured), so
+# the crossing's dopri5 runs stop just before it.
 
 
 @pytest.mark.parametrize("name", RIVALS)
-@pytest.mark.parametrize("method, t_final", [("rk4", 30.0), ("dopri5", 10.0)])
+@pytest.mark.parametrize("method, t_final", [("rk4", 30.0), ("dopri5", 2.9)])
 def test_crossing_runs_match(name, method, t_final):
     comp, ref = _pair(_crossing(name), method, 0.01, t_final)
     assert ref.status == "ok" and ref.y.shape[0] == int(round(t_final / 0.01)) + 1
@@ -374,7 +377,7 @@ def test_coincident_agents_end_the_run_as_in_the_reference():
 
 @pytest.mark.parametrize("name", RIVALS)
 def test_simulate_auto_runs_the_rival_on_numba(name):
-    sc = _crossing(name, t_final=8.0)
+    sc = _crossing(name, t_final=2.9)  # before the first knot (see the runs above)
     fast = simulate(sc)
     slow = simulate(sc, backend="numpy")
     assert fast.stats["backend"] == "numba" and slow.stats["backend"] == "numpy"
@@ -486,3 +489,23 @@ def test_batch_equals_single_runs_bit_for_bit(name):
         one = C.solve_compiled(sc, t_eval, Y0[b], "dopri5", dt=0.01)
         np.testing.assert_array_equal(full.solution(b).y, one.y)
         assert full.solution(b).nfev == one.nfev
+
+
+def test_a_rival_batch_from_other_starts_equals_looped_simulate():
+    """The rivals' constants depend on the initial state (the γ-agent, the aligned
+    offsets): each run of a batch gets its own, as :func:`simulate` gives it."""
+    from formsim import simulate_batch
+
+    sc = load_scenario("saturated-crossing", overrides={"time.t_final": 2.0, "time.method": "rk4"})
+    rng = np.random.default_rng(np.random.SeedSequence(21))
+    x0 = sc.positions + rng.normal(scale=0.5, size=(3, sc.n, sc.dim))
+    v0 = sc.velocities + rng.normal(scale=0.2, size=(3, sc.n, sc.dim))
+    for name in RIVALS:
+        run = sc.replace_protocol(name)
+        batch = simulate_batch(run, x0, v0)
+        for k in range(3):
+            r = simulate(run.with_state(x0[k], v0[k]))
+            assert r.stats["backend"] == "numba"
+            final = r.event.x if r.event is not None else r.x[-1]
+            np.testing.assert_array_equal(batch.x_final[k], final)
+            assert batch.metrics["formation_error"][k] == r.metrics["formation_error"]

@@ -414,6 +414,11 @@ def simulate_batch(
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
+    elif scenario.protocol.base != "paper":
+        # A rival's compiled constants depend on the run's initial state (Olfati-Saber's
+        # γ-agent starts at the mean position, linear consensus aligns its offsets to it),
+        # which the threaded batch, one parameter set for all runs, cannot hold: run by run.
+        results = (simulate(sc, backend="numba") for sc in runs)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")
     return _collect(results, store, every)

@@ -32,15 +32,13 @@ import numpy as np
 from numba import njit, prange
 
 from . import rivals as _rivals
-from .dense import (
+from ._shared import (
     _HOT,
     _JIT,
     LAW_CODES,
     LAW_LINEAR_CONSENSUS,
     LAW_OLFATI_SABER,
     LAW_PAPER,
-    TERM_SLOTS,
-    WS_CN,
     WS_F,
     WS_FO,
     WS_FV,
@@ -48,6 +46,10 @@ from .dense import (
     WS_U,
     WS_VR,
     WS_X,
+)
+from .dense import (
+    TERM_SLOTS,
+    WS_CN,
     _formation_block,
     _workspace,
     params_from_scenario,
