@@ -145,8 +145,8 @@ def test_unsupported_raise_not_implemented():
     )
     with pytest.raises(NotImplementedError):
         C.params_from_scenario(user)
-    with pytest.raises(NotImplementedError):
-        C.params_from_scenario(_paper(protocol__name="linear-consensus+cbf"))
+    # Every protocol and filter is compiled now (+cbf too: tests/test_backend_cbf.py).
+    assert C.params_from_scenario(_paper(protocol__name="linear-consensus+cbf")).cbf
     with pytest.raises(NotImplementedError):
         C.solve_compiled(sc, output_grid(1.0, 0.1), _state(sc), "scipy:RK45", dt=0.1)
 
