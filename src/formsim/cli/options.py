@@ -112,6 +112,14 @@ def load_with_sets(scenario: str, sets: tuple[str, ...]):
 
 
 @contextmanager
+def say_compiling(message: str) -> None:
+    """Write the one-line compile notice (:mod:`formsim.backends._notice`) to stderr, above
+    any progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(message, file=sys.stderr)
+
+
 def progress_bar(total: float, label: str):
     """A progress bar over simulated time (``total`` s) that appears only after about a second.
 

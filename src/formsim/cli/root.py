@@ -16,8 +16,17 @@ import warnings
 
 import click
 
+from ..backends._notice import compile_notice
 from ..errors import FormsimError
-from .options import EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, echo, show_warning
+from .options import (
+    EXIT_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    echo,
+    say_compiling,
+    show_warning,
+)
 
 COMMANDS = {
     "bench": "bench:bench",
@@ -89,7 +98,9 @@ def main(argv: list[str] | None = None) -> None:
     # (restored on the way out, for callers that run main() in their own process).
     shown, warnings.showwarning = warnings.showwarning, show_warning
     try:
-        _main(argv)
+        # A first run that compiles the numba kernels says so, one line on stderr.
+        with compile_notice(say_compiling):
+            _main(argv)
     finally:
         warnings.showwarning = shown
 
