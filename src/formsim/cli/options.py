@@ -111,7 +111,6 @@ def load_with_sets(scenario: str, sets: tuple[str, ...]):
     return load_scenario(scenario, parse_sets(sets))
 
 
-@contextmanager
 def say_compiling(message: str) -> None:
     """Write the one-line compile notice (:mod:`formsim.backends._notice`) to stderr, above
     any progress bar."""
@@ -120,6 +119,7 @@ def say_compiling(message: str) -> None:
     tqdm.write(message, file=sys.stderr)
 
 
+@contextmanager
 def progress_bar(total: float, label: str):
     """A progress bar over simulated time (``total`` s) that appears only after about a second.
 
