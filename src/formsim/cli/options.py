@@ -112,11 +112,14 @@ def load_with_sets(scenario: str, sets: tuple[str, ...]):
 
 
 def say_compiling(message: str) -> None:
-    """Write the one-line compile notice (:mod:`formsim.backends._notice`) to stderr, above
-    any progress bar."""
-    from tqdm import tqdm
+    """Write the one-line compile notice (:mod:`formsim.backends._notice`) to stderr.
 
-    tqdm.write(message, file=sys.stderr)
+    Written directly, not through ``tqdm.write``, which would draw a bar still within its
+    delay, at 0 while the kernels compile; on a terminal the line is cleared first, in
+    case a bar is showing."""
+    clear = "\r\x1b[K" if sys.stderr.isatty() else ""
+    sys.stderr.write(f"{clear}{message}\n")
+    sys.stderr.flush()
 
 
 @contextmanager
