@@ -9,6 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .backends import BACKENDS, compile_count, compiled_supported, select_backend
+from .backends.notice import compile_notice
 from .checks import describe, integer, real_array
 from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
@@ -112,6 +113,12 @@ def simulate(
             "progress", f"expected a callable progress(t) or None, got {describe(progress)}"
         )
     scenario = _time_options(scenario, options)
+    with compile_notice():  # one line if this first run compiles the numba kernels
+        return _simulate(scenario, backend, progress)
+
+
+def _simulate(scenario: Scenario, backend: str, progress) -> Result:
+    """:func:`simulate` after its checks."""
     engine = select_backend(scenario, backend)
     if engine == "sparse":  # a scenario stored sparsely: formsim.backends.sparse_run
         from .backends.sparse_run import simulate_sparse_scenario
@@ -421,7 +428,8 @@ def simulate_batch(
         results = (simulate(sc, backend="numba") for sc in runs)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")
-    return _collect(results, store, every)
+    with compile_notice():  # one line if this first batch compiles the numba kernels
+        return _collect(results, store, every)
 
 
 class _Summary(NamedTuple):

@@ -50,9 +50,9 @@ def stamp(namespace: dict) -> int:
     """
     from numba.core.dispatcher import Dispatcher
 
-    from ._notice import register
+    from .notice import register
 
-    register()  # the first run's compile notice hears numba compile these (backends._notice)
+    register()  # the first run's compile notice hears numba compile these (backends.notice)
     count = 0
     for obj in namespace.values():
         if not isinstance(obj, Dispatcher) or obj._cache is None:

@@ -960,7 +960,7 @@ def _pairwise_big(a, stk, stf):
 def _pairwise(a, stk, stf):
     """``np.add.reduce(a)`` for contiguous float64 (numpy's pairwise summation)."""
     if a.size <= 128:
-        return _pairwise_leaf(a, 0, a.size)
+        return _pairwise_leaf(a, np.int64(0), a.size)  # int64: one signature, not two
     return _pairwise_big(a, stk, stf)
 
 
@@ -1305,7 +1305,7 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
     found, the last says the budget ran out.
     """
     h = t1 - t0
-    nb = _SCAN_BUDGET  # midpoints left to the scan in this step
+    nb = np.int64(_SCAN_BUDGET)  # midpoints left (int64: _scan is compiled once, not twice)
     capped = False
     ta, ga = t0, g0
     ra = _rate(code, y0, p.n, p.d)  # dense(t0) is y0 (theta = 0; accepted steps are finite)
@@ -1462,6 +1462,8 @@ def _chord_event(
     ``evy``. Returns ``(code, t)`` (code 0: none). ``order``, ``tt``: scratch (>= nst).
     """
     m = y0.size
+    # int64, not Literal[int](2): one compiled _refine/_brentq/_dense serves _locate too
+    chord = np.int64(_CHORD)
     for s in range(1, nst):
         tt[s - 1] = ts[s]
     tt[nst - 1] = t_new
@@ -1490,7 +1492,7 @@ def _chord_event(
                 dy[j] = y1[j] - y0[j]
             ga = _g(code, y0, p.n, p.d, p.centers, p.radius, p.collision_distance)
             th = _refine(
-                code, t0, ga, t1, g1, t1, y1, _CHORD, t0, t1 - t0, y0, dy, dy, Q, tmp, p, ycand
+                code, t0, ga, t1, g1, t1, y1, chord, t0, t1 - t0, y0, dy, dy, Q, tmp, p, ycand
             )
             if best == 0 or th < best_t:
                 best, best_t = code, th

@@ -112,7 +112,7 @@ def load_with_sets(scenario: str, sets: tuple[str, ...]):
 
 
 def say_compiling(message: str) -> None:
-    """Write the one-line compile notice (:mod:`formsim.backends._notice`) to stderr.
+    """Write the one-line compile notice (:mod:`formsim.backends.notice`) to stderr.
 
     Written directly, not through ``tqdm.write``, which would draw a bar still within its
     delay, at 0 while the kernels compile; on a terminal the line is cleared first, in

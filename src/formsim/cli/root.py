@@ -16,7 +16,7 @@ import warnings
 
 import click
 
-from ..backends._notice import compile_notice
+from ..backends.notice import compile_notice
 from ..errors import FormsimError
 from .options import (
     EXIT_INPUT,
