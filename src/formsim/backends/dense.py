@@ -328,6 +328,12 @@ class CompiledParams(NamedTuple):
     cbf_k1: float
     cbf_u_max: float
     cbf_bound: int
+    # compile-time switches: None (off) or an empty array (on). numba types a NamedTuple
+    # by its fields' types, so a run without the CBF filter (or a rival law) has a params
+    # type of its own, and the kernels compiled for it leave that code out (_cbf_post,
+    # _law_serial prune on ``is not None``): a first paper run compiles less.
+    cbf_on: object
+    rival_on: object
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -446,6 +452,8 @@ def params_from_scenario(scenario) -> CompiledParams:
         u_max,
         user_ds,
         *_cbf_fields(scenario),
+        np.zeros(0) if scenario.protocol.cbf else None,
+        np.zeros(0) if LAW_CODES[p.base] != LAW_PAPER else None,
     )
 
 
@@ -787,7 +795,18 @@ def _workspace(p):
 @njit(**_HOT)
 def _rhs_ws(t, y, p, ws, out):
     """Serial fused right-hand side ``out = f(t, y)`` using workspace ``ws``."""
-    if p.law != LAW_PAPER:  # the rival laws (backends/rivals.py)
+    _law_serial(t, y, p, ws, out, p.rival_on)
+    # filters (backends/filters.py): after the law, over all agents
+    if p.sat_mode != SAT_NONE:
+        saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
+    _cbf_post(y, out, p, ws, p.cbf_on)
+
+
+@njit(**_HOT)
+def _law_serial(t, y, p, ws, out, rival_on):
+    """The law's input into ``out``: a rival (backends/rivals.py) if ``rival_on`` is
+    not None, else the paper's; numba prunes the other branch at compile time."""
+    if rival_on is not None:
         _prologue(t, y, ws[WS_X], ws[WS_VR], p)
         _rival_prologue(t, p, ws)
         _rival_block(0, p.n, y, p, ws, out)
@@ -796,10 +815,13 @@ def _rhs_ws(t, y, p, ws, out):
         _prologue(t, y, X, Vr, p)
         _formation_block(0, p.n, X, F, S, p)
         _local_block(0, p.n, y, F, Fv, Fo, Vr, out, p)
-    # filters (backends/filters.py): after the law, over all agents
-    if p.sat_mode != SAT_NONE:
-        saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
-    if p.cbf:  # one QP over the whole state (pairs couple the agents)
+
+
+@njit(**_HOT)
+def _cbf_post(y, out, p, ws, cbf_on):
+    """The CBF filter over the whole state (pairs couple the agents), if ``cbf_on`` is
+    not None; compiled to nothing otherwise (the branch is pruned)."""
+    if cbf_on is not None:
         cbf_block(y, out, p.n, p.d, p, ws[WS_UN], ws[WS_CW], ws[WS_CI], ws[WS_CN])
 
 
@@ -828,8 +850,7 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
     # filters (backends/filters.py): after the law, over all agents
     if p.sat_mode != SAT_NONE:
         saturate_block(out, p.n, p.d, p.u_max, p.sat_mode)
-    if p.cbf:  # one QP over the whole state (pairs couple the agents)
-        cbf_block(y, out, p.n, p.d, p, ws[WS_UN], ws[WS_CW], ws[WS_CI], ws[WS_CN])
+    _cbf_post(y, out, p, ws, p.cbf_on)
 
 
 @njit(inline="always", **_JIT)

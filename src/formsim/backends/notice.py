@@ -31,7 +31,7 @@ __all__ = ["COMPILE_SECONDS", "MESSAGE", "CompileNotice", "compile_notice"]
 
 #: About how long a first ``formsim run paper-b`` compiles (s), measured on this project's
 #: 2-core development machine under load (see docs/performance.md, "Cold start").
-COMPILE_SECONDS = 25
+COMPILE_SECONDS = 35
 
 MESSAGE = (
     f"formsim: compiling the numba kernels once (about {COMPILE_SECONDS} s; "

@@ -151,6 +151,14 @@ def _rival_gradient(t, y, p, ws):
             _rivals._obstacle_sum(i, y, p, ws[WS_FO])
 
 
+@njit(**_HOT)
+def _rival_gradient_if(t, y, p, ws, rival_on):
+    """:func:`_rival_gradient` for a rival law (``rival_on`` not None); nothing, and
+    nothing compiled (the branch is pruned), for the paper's."""
+    if rival_on is not None:
+        _rival_gradient(t, y, p, ws)
+
+
 @njit(inline="always", **_JIT)
 def _missing_gradient(p, ws, i, c):
     """``-g`` for the paper's ``-∇_x V`` terms the law lacks (see :func:`_rival_gradient`),
@@ -210,8 +218,7 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, uapp, ku, scal, clear, insi
     nd = n * d
     _rhs(t, y, p, ws, out)
     _read_terms(p, y, ws, out, terms, kt)
-    if p.law != LAW_PAPER:
-        _rival_gradient(t, y, p, ws)
+    _rival_gradient_if(t, y, p, ws, p.rival_on)
     filtered = p.cbf or p.sat_mode != SAT_NONE
     nterm = terms.shape[0]
     X = ws[_X]  # positions, X[c, i]
