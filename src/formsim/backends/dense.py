@@ -50,14 +50,18 @@ right-hand side is one dispatcher (:func:`_rhs_ws`, its three blocks inlined), t
 integration loop another (:func:`_run`), and :func:`_solve_one` wraps the allocations.
 The kernels allocate nothing and are compiled without reference counting (``_HOT``). The
 threaded right-hand side is only compiled when first used: :func:`_fun` branches on
-``nch is None``, which numba prunes at compile time. A named kernel is an integer code,
-branched on outside the inner loops; only a user kernel's ``ds`` is a first-class
-function (a ``cfunc`` in ``CompiledParams.user_ds``, :mod:`formsim.backends.filters`), and
-the named kernels carry a fixed dummy of its type, so the params' numba type, and with it
-every cached kernel, is the same for all. Nothing is recursive (numba cannot cache it).
-Cold cache on this machine: about 2 s for :func:`rhs`, 16 s for the first
-:func:`solve_compiled`, 9 s more for the batch, 14 s more for the threaded path; a warm
-cache loads in well under a second.
+``nch is None``, which numba prunes at compile time. The same pruning keeps the CBF
+filter and the rival laws out of the kernels of a run that does not use them: their
+switches ``CompiledParams.cbf_on`` and ``rival_on`` are None or an empty array, so such
+a run's params have a numba type of their own (:func:`_cbf_post`, :func:`_law_serial`).
+A named kernel is an integer code, branched on outside the inner loops; only a user
+kernel's ``ds`` is a first-class function (a ``cfunc`` in ``CompiledParams.user_ds``,
+:mod:`formsim.backends.filters`), the named kernels carrying a fixed dummy of its type.
+Nothing is recursive (numba cannot cache it). Cold cache, measured on the quiet 2-core
+machine with a ``numba:compile`` listener: a first ``simulate(paper-b)`` compiles for
+34 s (``_run`` and its callees 21 s, the series 8 s; 63 s before the switches, about
+16 s before this session added the rivals, filters, series and continuous-time minima);
+a warm cache loads in well under a second.
 
 numba's cache
 -------------
