@@ -120,19 +120,36 @@ def _maxrss_mb(ru_maxrss: int) -> float:
     return ru_maxrss / (2**20 if sys.platform == "darwin" else 1024.0)
 
 
+def _vm_hwm_kib(pid: int) -> int:
+    """``VmHWM`` (KiB) of a running process from ``/proc``; 0 where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
 def run_child(cmd: list[str], *, env: dict | None = None, timeout: float = 900.0) -> dict:
     """Run ``cmd`` and measure that process alone.
 
     Returns ``{"rc", "stdout", "stderr", "wall_s", "peak_rss_mb", "timed_out"}``: the
-    wall time from start to exit (seconds) and the child's peak resident set (MiB) from
-    ``os.wait4``, which reports on this one child, unlike ``RUSAGE_CHILDREN`` (the
-    maximum over every child this process has waited for).
+    wall time from start to exit (seconds) and the child's peak resident set (MiB). On
+    Linux that is the largest ``VmHWM`` of ``/proc/<pid>/status`` read while it runs
+    (every 20 ms; the high-water mark of the child's own address space): ``os.wait4``'s
+    ``ru_maxrss`` is not, since Linux carries the address space the child was forked
+    with, this process's, into it at ``exec`` (measured: 1.6 GB reported for a
+    ``formsim run`` that ``/usr/bin/time`` puts at 0.44 GB). Elsewhere ``os.wait4``.
     """
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
         timed_out = False
+        hwm_kib = 0
         while True:
+            hwm_kib = max(hwm_kib, _vm_hwm_kib(proc.pid))
             pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
             if pid:
                 break
@@ -151,7 +168,7 @@ def run_child(cmd: list[str], *, env: dict | None = None, timeout: float = 900.0
             "stdout": out.read().decode("utf-8", "replace"),
             "stderr": err.read().decode("utf-8", "replace"),
             "wall_s": wall,
-            "peak_rss_mb": _maxrss_mb(ru.ru_maxrss),
+            "peak_rss_mb": hwm_kib / 1024.0 if hwm_kib else _maxrss_mb(ru.ru_maxrss),
             "timed_out": timed_out,
         }
 
