@@ -1361,6 +1361,24 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
     return False, 0.0, ga, capped
 
 
+@njit(inline="always", **_JIT)
+def _position_coeff(kind, c, j, h, Q, y0, ystep, f0, f1):
+    """Coefficient ``c`` (of ``θ^(c+1)``) of component ``j`` of the step's position
+    interpolant: DP5's quartic (``h Q[c, j]``) or the cubic Hermite in monomial form, as
+    :func:`formsim.integrate.extrema.position_coeffs`; the step screen and the extrema
+    both read it here."""
+    if kind == _QUARTIC:
+        return h * Q[c, j]
+    dx = ystep[j] - y0[j]
+    g0 = h * f0[j]
+    g1 = h * f1[j]
+    if c == 0:
+        return g0
+    if c == 1:
+        return 3.0 * dx - 2.0 * g0 - g1
+    return -2.0 * dx + g0 + g1
+
+
 @njit(**_HOT)
 def _motion(kind, h, y0, ystep, f0, f1, Q, p, tau):
     """:func:`formsim.integrate.events.motion_bound` of the accepted step ``[t0, t0 + h]``:
@@ -1375,18 +1393,7 @@ def _motion(kind, h, y0, ystep, f0, f1, Q, p, tau):
             sq = 0.0
             for k in range(d):
                 j = i * d + k
-                if kind == _QUARTIC:
-                    a = h * Q[c, j]
-                else:  # the cubic Hermite in monomial form, as position_coeffs
-                    dx = ystep[j] - y0[j]
-                    g0 = h * f0[j]
-                    g1 = h * f1[j]
-                    if c == 0:
-                        a = g0
-                    elif c == 1:
-                        a = 3.0 * dx - 2.0 * g0 - g1
-                    else:
-                        a = -2.0 * dx + g0 + g1
+                a = _position_coeff(kind, c, j, h, Q, y0, ystep, f0, f1)
                 sq += a * a
             acc = acc + np.sqrt(sq)
         tau[i] = acc
@@ -1588,18 +1595,7 @@ def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext
     for c in range(q):
         sc = th ** (c + 1.0)
         for j in range(nd):
-            if kind == _QUARTIC:
-                a = h * Q[c, j]
-            else:  # the cubic Hermite in monomial form, as position_coeffs
-                dx = ystep[j] - y0[j]
-                g0 = h * f0[j]
-                g1 = h * f1[j]
-                if c == 0:
-                    a = g0
-                elif c == 1:
-                    a = 3.0 * dx - 2.0 * g0 - g1
-                else:
-                    a = -2.0 * dx + g0 + g1
+            a = _position_coeff(kind, c, j, h, Q, y0, ystep, f0, f1)
             Ax[c, j] = a * sc
     for i in range(n):  # σ_i = Σ_c c |A_c,i|
         acc = 0.0
