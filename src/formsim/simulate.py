@@ -18,6 +18,7 @@ from .integrate.driver import output_grid
 from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
+from .model.network import network_active, network_plan
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
@@ -129,6 +130,7 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
     loop = ClosedLoop(scenario)
     t_eval = output_grid(tc.t_final, tc.dt)
     y0 = loop.pack(scenario.positions, scenario.velocities)
+    network = _network_state(scenario, engine, backend, t_eval, y0)
     start = _time.perf_counter()
     compiled = None
     if engine == "numba":
@@ -146,6 +148,7 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
             tc.max_steps,
             loop=loop,
             progress=progress,
+            network=network,
         )
         after = compile_count(_compiled._solve_one)
         compiled = (
@@ -168,13 +171,71 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
             extrema=_tracker(scenario),
         )
     wall = _time.perf_counter() - start
-    result = _package(scenario, loop, sol, wall, engine)
+    result = _package(scenario, loop, sol, wall, engine, network)
     # A first run compiles the kernels, a first call in a process loads them from numba's
     # cache: both count in the wall time, so say which happened ("compiled", "loaded", None).
     result.stats["compiled"] = compiled
     # Why "auto" ran the numpy reference (None when it ran compiled or numpy was asked for).
     result.stats["fallback"] = compiled_supported(scenario) if backend == "auto" else None
     return result
+
+
+def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
+    """The run's :class:`~formsim.backends.network.NetState` (docs/equations.md §11), or
+    None without a network feature; its draws come from ``[network] seed``.
+
+    Raises
+    ------
+    FormsimError
+        When the run would not be compiled: only the compiled engine models the network.
+    """
+    if not network_active(scenario):
+        return None
+    if engine != "numba":
+        why = "" if backend != "auto" else f" ({compiled_supported(scenario)})"
+        raise FormsimError(
+            "backend",
+            f"a scenario with [network] delays, sampled links or actuator noise runs on the "
+            f"compiled engine only, and this one would run on {engine}{why}; use "
+            "backend='numba' (or 'auto') with a compiled protocol",
+        )
+    from .backends.network import net_state
+
+    plan = network_plan(scenario)
+    n, d = scenario.n, scenario.dim
+    tc = scenario.time
+    return net_state(plan, float(t_eval[0]), y0, n, d, int(tc.max_steps), t_eval.size)
+
+
+def _network_series(scenario, ideal: Series, t, x, v, q) -> Series:
+    """``ideal`` (the series of the states, with the ideal inputs) with the inputs the run
+    applied: each agent's from its known states (§11). ``dV/dt`` stays exact: it is
+    ``Σ_i v_i · (u_i - g_i)`` with ``g = -∇_x V`` of the true state, so it moves by
+    ``Σ_i v_i · (u_i - u_i^ideal)``."""
+    from dataclasses import replace
+
+    from .backends.series import network_inputs
+
+    terms, unom, u = network_inputs(scenario, t, x, v, q)
+    with np.errstate(over="ignore", invalid="ignore"):
+        rate = ideal.lyapunov_rate
+        if rate is not None:
+            rate = rate + (v * (u - ideal.u)).sum(axis=(1, 2))
+        norm2 = (u * u).sum(axis=(1, 2))
+        big = np.linalg.norm(u, axis=2).max(axis=1) if u.shape[1] else np.zeros(len(t))
+    finite = ideal.finite & np.isfinite(u).all(axis=(1, 2)) & np.isfinite(unom).all(axis=(1, 2))
+    for arr in terms.values():
+        finite &= np.isfinite(arr).all(axis=(1, 2))
+    return replace(
+        ideal,
+        u_terms=terms,
+        u_nominal=unom,
+        u=u,
+        lyapunov_rate=rate,
+        control_norm2=norm2,
+        max_control=big,
+        finite=finite,
+    )
 
 
 def _tracker(scenario: Scenario) -> ExtremaTracker:
@@ -205,10 +266,12 @@ def _first_overflow(series: Series, v):
     return k, "V of eq. (17) (its potential energy)", ()
 
 
-def _series(scenario, protocol, t, x, v, filtered: bool, engine: str) -> Series:
-    """The run's :class:`Series`: compiled where the run was and the law is, else numpy.
+def _series(scenario, protocol, t, x, v, filtered: bool, engine: str, network=None) -> Series:
+    """The run's :class:`Series`: compiled where the run was and the law is, else numpy;
+    with a ``network``, the inputs as the run applied them (:func:`_network_series`).
 
-    Either way a CBF filter's ``infeasible`` grows by the samples where it was infeasible.
+    Either way a CBF filter's ``infeasible`` grows by the samples where it was infeasible
+    (of the ideal filter on the true state, with a network).
     """
     if engine == "numba":
         from .backends import series as _compiled_series
@@ -218,6 +281,8 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str) -> Series:
             series = _compiled_series.series_compiled(scenario, t, x, v, infeasible=flags)
             if isinstance(protocol, CBFFilter):
                 protocol.infeasible += int(flags.sum())
+            if network is not None:
+                series = _network_series(scenario, series, t, x, v, network)
             return series
     return series_numpy(scenario, protocol, t, x, v, filtered)
 
@@ -242,7 +307,9 @@ def _metrics(
     return metrics, message
 
 
-def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str) -> Result:
+def _package(
+    scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str, network=None
+) -> Result:
     """Turn a :class:`~formsim.integrate.Solution` into a :class:`Result` with metrics.
 
     Nothing non-finite is stored: where ``u``, a term of it or ``V`` (eq. 17) overflows
@@ -295,7 +362,7 @@ def _package(scenario: Scenario, loop: ClosedLoop, sol, wall: float, engine: str
     filtered = cbf or isinstance(protocol, Saturated)
     if cbf:  # count the samples' infeasible filter calls only
         protocol.infeasible = 0
-    series = _series(scenario, protocol, t, x, v, filtered, engine)
+    series = _series(scenario, protocol, t, x, v, filtered, engine, network)
     overflow = _first_overflow(series, v)
     if overflow is not None:
         k, words, agents = overflow
@@ -421,10 +488,11 @@ def simulate_batch(
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
-    elif scenario.protocol.base != "paper":
+    elif scenario.protocol.base != "paper" or network_active(scenario):
         # A rival's compiled constants depend on the run's initial state (Olfati-Saber's
         # γ-agent starts at the mean position, linear consensus aligns its offsets to it),
         # which the threaded batch, one parameter set for all runs, cannot hold: run by run.
+        # So does a network (its state, draws and history are the run's own).
         results = (simulate(sc, backend="numba") for sc in runs)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")

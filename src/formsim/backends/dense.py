@@ -134,6 +134,7 @@ from .filters import (
     pairs_user,
     saturate_block,
 )
+from .network import H_OVERFLOW, P_ACT, P_BP, hist_find, hist_push, net_breakpoint
 from .qp import cbf_bound_code, cbf_work_size
 from .rivals import OS_CONSTANTS, _rival_block, _rival_prologue
 
@@ -166,6 +167,8 @@ INTERRUPTED = 10
 # but the unsaturated paper protocol) when there is no collision distance. The code of an
 # event in the loop is its status.
 EVENT_COINCIDE = 11
+# A run with delayed links (backends/network.py) needed a step its history ring had dropped.
+FAIL_HISTORY = 12
 _OUTCOMES = {
     OK: (Outcome.OK, ()),
     EVENT_OBSTACLE: (Outcome.EVENT_OBSTACLE, ()),
@@ -178,12 +181,13 @@ _OUTCOMES = {
     FAIL_ENDED: (Outcome.ENDED_EARLY, ()),
     FAIL_STALLED: (Outcome.STEP_STALLED, ("t0", "t1", "min_step")),
     FAIL_INIT: (Outcome.INITIAL_NONFINITE, ("t",)),
+    FAIL_HISTORY: (Outcome.HISTORY_OVERFLOW, ("t", "capacity")),
 }
 #: Status code -> :attr:`Solution.status` (``"ok"``, ``"event"``, ``"failed"``).
 STATUS_NAMES = {code: outcome.status for code, (outcome, _) in _OUTCOMES.items()}
 # Failures at a finite state the loop leaves in ``evy`` (time in info_f[F_EVT]), for
 # ClosedLoop.stiffest: the driver's Solution.failure.
-_AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED)
+_AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED, FAIL_HISTORY)
 
 # slots of the integer / float info vectors filled by the core
 I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF, I_SCAN = range(11)
@@ -857,6 +861,147 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
     _cbf_post(y, out, p, ws, p.cbf_on)
 
 
+# ----------------------------------------------------------------------------------
+# the right-hand side with known states (docs/equations.md §11; backends/network.py)
+# ----------------------------------------------------------------------------------
+
+
+@njit(**_HOT)
+def _hist_eval(q, tq, out):
+    """``y(tq)`` from the run's history (§11.1): the initial state at or before the start,
+    else the dense output of the kept step that covers ``tq`` (``q.hist_meta[3]`` is the
+    interpolant's kind). A time older than every kept step sets the overflow flag (the
+    loop then ends the run) and reads the initial state."""
+    if tq <= q.t0:
+        _copy(out, q.y0)
+        return
+    e = hist_find(q, tq)
+    if e < 0:
+        _copy(out, q.y0)
+        return
+    Y = q.hist_y[e]
+    _dense(tq, q.hist_meta[3], q.hist_t[e], q.hist_h[e], Y[0], Y[1], Y[2], Y[3], Y[1:5], out)
+
+
+@njit(**_HOT)
+def _view(i, y, q, n, d):
+    """Agent ``i``'s view of the state into ``q.seen``: its own ``x_i, v_i`` from ``y``,
+    agent ``j``'s as ``x̂_ij, v̂_ij`` (§11): the held packet (sampled links), the delayed
+    state ``q.dly[lag]`` (continuous links with a delay), else ``y``."""
+    nd = n * d
+    v = q.seen
+    for j in range(n):
+        if j != i and q.mode == 2:
+            for c in range(d):
+                v[j * d + c] = q.held[i, j, c]
+                v[nd + j * d + c] = q.held[i, j, d + c]
+            continue
+        lag = -1 if j == i else q.lag_of[i, j]
+        if lag >= 0:
+            D = q.dly[lag]
+            for c in range(d):
+                v[j * d + c] = D[j * d + c]
+                v[nd + j * d + c] = D[nd + j * d + c]
+        else:
+            for c in range(d):
+                v[j * d + c] = y[j * d + c]
+                v[nd + j * d + c] = y[nd + j * d + c]
+
+
+@njit(**_HOT)
+def _law_range(t, y, p, ws, out, i0, i1, rival_on):
+    """As :func:`_law_serial`, for agents ``i0 <= i < i1`` only (their rows of ``out``
+    and of the term slots); the others' states are read from ``y``."""
+    if rival_on is not None:
+        _prologue(t, y, ws[WS_X], ws[WS_VR], p)
+        _rival_prologue(t, p, ws)
+        _rival_block(i0, i1, y, p, ws, out)
+    else:
+        X, F, Fv, Fo, Vr, S = ws[:6]
+        _prologue(t, y, X, Vr, p)
+        _formation_block(i0, i1, X, F, S, p)
+        _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p)
+
+
+@njit(**_HOT)
+def _net_law(t, y, p, q, ws, out, cbf_on):
+    """Each agent's input on its own view (§11), filters included, into ``out``.
+
+    Without the CBF filter ``u_i`` needs agent ``i``'s row of the law only
+    (:func:`_law_range`), then the saturation post-pass (per agent). With it (``cbf_on``
+    not None, pruned at compile time), agent ``i`` solves the filter's QP over the whole
+    view and keeps its own row (the choice docs/scenarios.md states).
+    """
+    n, d = p.n, p.d
+    nd = n * d
+    outv = q.outv
+    for i in range(n):
+        _view(i, y, q, n, d)
+        if cbf_on is not None:
+            _rhs_ws(t, q.seen, p, ws, outv)
+        else:
+            _law_range(t, q.seen, p, ws, outv, i, i + 1, p.rival_on)
+        for c in range(d):
+            out[nd + i * d + c] = outv[nd + i * d + c]
+            out[i * d + c] = y[nd + i * d + c]
+    if cbf_on is None and p.sat_mode != SAT_NONE:
+        saturate_block(out, n, d, p.u_max, p.sat_mode)
+
+
+@njit(**_HOT)
+def _net_apply(t, y, p, q, ws, out):
+    """``f(t, y)`` with known states already in ``q`` (held packets or ``q.dly``) and the
+    actuator's disturbance of the current hold period added to the applied input."""
+    if q.mode == 0:
+        _rhs_ws(t, y, p, ws, out)
+    else:
+        _net_law(t, y, p, q, ws, out, p.cbf_on)
+    if q.act_noise.shape[0] > 0:
+        n, d = p.n, p.d
+        nd = n * d
+        a = q.ptr[P_ACT]
+        for i in range(n):
+            for c in range(d):
+                out[nd + i * d + c] += q.act_noise[a, i, c]
+
+
+@njit(**_HOT)
+def _net_fun(t, y, p, q, ws, out):
+    """The closed loop of §11 at ``(t, y)``: the delayed states from the history first
+    (continuous links), then :func:`_net_apply`."""
+    if q.mode == 1:
+        for lag in range(q.lags.size):
+            _hist_eval(q, t - q.lags[lag], q.dly[lag])
+    _net_apply(t, y, p, q, ws, out)
+
+
+@njit(**_HOT)
+def _land(q, t_new, min_step):
+    """``t_new``, or the next breakpoint where the step would reach, pass or nearly
+    reach it (closer than ``min_step``): the step then ends exactly on it."""
+    if q.ptr[P_BP] < q.bp.size:
+        tb = q.bp[q.ptr[P_BP]]
+        if t_new >= tb or tb - t_new < min_step:
+            return tb
+    return t_new
+
+
+@njit(**_HOT)
+def _at_breakpoint(q, t):
+    """Whether the loop stands on (or past) the next breakpoint."""
+    return q.ptr[P_BP] < q.bp.size and t >= q.bp[q.ptr[P_BP]]
+
+
+@njit(**_HOT)
+def _net_record(q, k, tk):
+    """At output sample ``k`` (time ``tk``): the delayed states (continuous links), from
+    which the series recompute the inputs (:func:`formsim.backends.series.network_inputs`);
+    sampled links need nothing (the broadcasts are kept)."""
+    if q.mode == 1:
+        for lag in range(q.lags.size):
+            _hist_eval(q, tk - q.lags[lag], q.rec_dly[k, lag])
+
+
 @njit(inline="always", **_JIT)
 def _all_finite(a):
     for i in range(a.size):
@@ -866,13 +1011,17 @@ def _all_finite(a):
 
 
 @njit(inline="always", **_JIT)
-def _fun(t, y, p, ws, out, nch, nf):
-    """``out = f(t, y)``: serial if ``nch`` is None (pruned at compile time), else threaded.
+def _fun(t, y, p, q, ws, out, nch, nf):
+    """``out = f(t, y)``: serial if ``nch`` is None (pruned at compile time), else threaded;
+    with a network ``q`` (not None; :mod:`formsim.backends.network`), the right-hand side
+    with known states (:func:`_net_fun`, serial).
 
     Like ``ClosedLoop.__call__``, a finite ``y`` with a non-finite ``f`` is remembered
     (``nf[0] = 1``, ``nf[1] = t``, ``nf[2:] = y``) for the failure diagnosis.
     """
-    if nch is None:
+    if q is not None:
+        _net_fun(t, y, p, q, ws, out)
+    elif nch is None:
         _rhs_ws(t, y, p, ws, out)
     else:
         _rhs_ws_par(t, y, p, ws, out, nch)
@@ -1002,7 +1151,7 @@ def _copy(dst, src):
 
 
 @njit(**_HOT)
-def _rk_step(A, B, C, nst, t, y, f, h, K, Ys, ynew, fnew, p, ws, nch, nf):
+def _rk_step(A, B, C, nst, t, y, f, h, K, Ys, ynew, fnew, p, q, ws, nch, nf):
     """``RungeKutta._rk_step``: stages into ``Ys[1:nst]``, ``K`` (with ``f(y_new)``)."""
     m = y.size
     _copy(K[0], f)
@@ -1011,15 +1160,15 @@ def _rk_step(A, B, C, nst, t, y, f, h, K, Ys, ynew, fnew, p, ws, nch, nf):
         dst = Ys[s] if s < nst else ynew
         for j in range(m):
             dst[j] = 0.0
-        for q in range(s):
-            c = A[s, q] if s < nst else B[q]
-            Kq = K[q]
+        for r in range(s):
+            c = A[s, r] if s < nst else B[r]
+            Kq = K[r]
             for j in range(m):
                 dst[j] += c * Kq[j]
         for j in range(m):
             dst[j] = y[j] + h * dst[j]
         ts = t + C[s] * h if s < nst else t + h
-        _fun(ts, dst, p, ws, K[s], nch, nf)
+        _fun(ts, dst, p, q, ws, K[s], nch, nf)
     _copy(fnew, K[nst])
 
 
@@ -1058,7 +1207,7 @@ def _scaled_sq(u, y, atol, rtol, buf):
 
 
 @njit(**_HOT)
-def _initial_step(t, y, f, t_bound, atol, rtol, p, ws, nch, nf, buf, ystg, f1, stk, stf):
+def _initial_step(t, y, f, t_bound, atol, rtol, p, q, ws, nch, nf, buf, ystg, f1, stk, stf):
     """``RungeKutta._initial_step`` (Hairer, Nørsett & Wanner II.4); 0 where the scaled
     norms overflow, with no right-hand side evaluated, as there."""
     m = y.size
@@ -1073,7 +1222,7 @@ def _initial_step(t, y, f, t_bound, atol, rtol, p, ws, nch, nf, buf, ystg, f1, s
     h0 = min(h0, span)
     for j in range(m):
         ystg[j] = y[j] + h0 * f[j]
-    _fun(t + h0, ystg, p, ws, f1, nch, nf)
+    _fun(t + h0, ystg, p, q, ws, f1, nch, nf)
     for j in range(m):
         f1[j] = f1[j] - f[j]
     _scaled_sq(f1, y, atol, rtol, buf)
@@ -1672,6 +1821,7 @@ def _solve_core(
     max_step,
     max_steps,
     p,
+    q,
     nch,
     out,
     ke,
@@ -1743,6 +1893,7 @@ def _solve_core(
         max_step,
         max_steps,
         p,
+        q,
         nch,
         out,
         ke,
@@ -1778,6 +1929,7 @@ def _run(
     max_step,
     max_steps,
     p,
+    q,
     nch,
     out,
     ke,
@@ -1829,7 +1981,11 @@ def _run(
         code_agt = EVENT_COINCIDE
     g_obs = _g(code_obs, y0, n, d, p.centers, p.radius, p.collision_distance) if code_obs else 0.0
     g_agt = _g(code_agt, y0, n, d, p.centers, p.radius, p.collision_distance) if code_agt else 0.0
-    _fun(t0, y, p, ws, f, nch, nf)
+    if q is not None:  # the network's events at t0: broadcast 0, arrivals without delay
+        q.hist_meta[3] = kind
+        net_breakpoint(q, t0, y0, n, d)
+        _net_record(q, 0, t0)
+    _fun(t0, y, p, q, ws, f, nch, nf)
     nfev = 1
     t = t0
     if not _all_finite(f):  # the driver's check of f(t0, y0)
@@ -1841,8 +1997,12 @@ def _run(
     h_last = 0.0
     h_next = 0.0
     if adaptive and status == OK:  # never dt: the steps must not depend on the output grid
+        # with delays the estimate's trial stage must not look ahead of the history
+        t_trial = t_end
+        if q is not None:
+            t_trial = min(t_end, t + q.tau_min)
         h_next = _initial_step(
-            t, y, f, t_end, atol, rtol, p, ws, nch, nf, buf, Ys[0], tmp, stk, stf
+            t, y, f, t_trial, atol, rtol, p, q, ws, nch, nf, buf, Ys[0], tmp, stk, stf
         )
         if h_next > 0.0:  # the estimate evaluated f once
             nfev += 1
@@ -1873,6 +2033,8 @@ def _run(
             tm = max(abs(t), abs(t_end))
             floor = 10 * (np.nextafter(tm, np.inf) - tm)  # rk.step_floor
             hh = min(h_next, max_step)
+            if q is not None:  # every stage's t - τ within the accepted history (§11.1)
+                hh = min(hh, q.tau_min)
             rejected = False
             failed = False
             t_new = t
@@ -1883,8 +2045,10 @@ def _run(
                 t_new = t + hh
                 if t_new > t_end or t_end - t_new < min_step:
                     t_new = t_end
+                if q is not None:  # land on the next breakpoint
+                    t_new = _land(q, t_new, min_step)
                 hh = t_new - t
-                _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, ws, nch, nf)
+                _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, q, ws, nch, nf)
                 nfev += nst
                 err = _err_norm(hh, K, y, ynew, atol, rtol, buf, stk, stf)
                 if not math.isfinite(err):  # a trial stage met a singularity
@@ -1914,8 +2078,13 @@ def _run(
             t_new = min(t0 + kfix * dt, t_end)  # rk.fixed_step_end
             if t_end - t_new < _LAST_STEP_SLACK * dt:
                 t_new = t_end
+            if q is not None:  # a breakpoint first: the grid point next
+                t_land = _land(q, t_new, 0.0)
+                if t_land < t_new:
+                    kfix -= 1
+                t_new = t_land
             hh = t_new - t
-            _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, ws, nch, nf)
+            _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, q, ws, nch, nf)
             nfev += nst
             if not (_all_finite(ynew) and _all_finite(fnew)):
                 status = FAIL_FIXED
@@ -1961,6 +2130,16 @@ def _run(
             break
         if adaptive:  # the events, the samples and the extrema read it
             _dense_q(K, Q)
+        if q is not None:
+            if q.mode == 1:  # the delayed links read the step from now on
+                hist_push(q, kind, t_old, h_last, yold, y, fold, f, Q)
+            if q.hist_meta[H_OVERFLOW] != 0:
+                status = FAIL_HISTORY
+                fa = t_old
+                fb = float(q.hist_t.size)
+                _copy(evy, yold)
+                rec_t = t_old
+                break
         if code_obs or code_agt:  # the motion bound of the step screen, shared by both
             top, margin = _motion(kind, h_last, yold, y, fold, f, Q, p, tau)
         for code in (code_obs, code_agt):
@@ -1994,10 +2173,17 @@ def _run(
             else:
                 _dense(tk, kind, t_old, h_last, yold, y, fold, f, Q, tmp)
                 first_bad = _store(n_out, tmp, out, ke, ylast, first_bad)
+            if q is not None:
+                _net_record(q, n_out, tk)
             n_out += 1
         if rec:
             status = rec
             break
+        if q is not None:
+            # broadcasts, arrivals, a new actuator period: f(t, y) jumps (§11.2-11.4)
+            if _at_breakpoint(q, t) and net_breakpoint(q, t, y, n, d):
+                _fun(t, y, p, q, ws, f, nch, nf)
+                nfev += 1
     if status == OK and n_out < T:  # defensive, as in the driver
         status = FAIL_ENDED
     eva = evb = -1
@@ -2037,6 +2223,7 @@ def _solve_one(
     max_step,
     max_steps,
     p,
+    q,
     nch,
     out,
     ke,
@@ -2067,6 +2254,7 @@ def _solve_one(
         max_step,
         max_steps,
         p,
+        q,
         nch,
         out,
         ke,
@@ -2121,6 +2309,7 @@ def _solve_batch(
             max_step,
             max_steps,
             p,
+            None,
             None,
             out[b],
             ke,
@@ -2380,6 +2569,7 @@ def solve_compiled(
     parallel: bool | None = None,
     loop=None,
     progress=None,
+    network=None,
 ):
     """Compiled ``solve(ClosedLoop(scenario), t_eval, y0, method, ..., events=loop.events())``.
 
@@ -2391,7 +2581,9 @@ def solve_compiled(
     CBF filter's ``infeasible``/``unsolved`` counts grow as the numpy run's would
     (:func:`cbf_counts`). Ctrl-C stops the run within about one step (KeyboardInterrupt,
     see :class:`_Watch`), and ``progress(t)`` is called while it runs, from a second on
-    (from another thread).
+    (from another thread). ``network``: a :class:`~formsim.backends.network.NetState`
+    (docs/equations.md §11), updated in place (its broadcasts and delayed states are
+    what the series recompute the inputs from); the right-hand side then runs serially.
 
     Raises
     ------
@@ -2408,7 +2600,7 @@ def solve_compiled(
     nth = numba.get_num_threads()
     # Two chunks per thread: with one each, numba's scheduler ran both chunks on one
     # thread here (N=1024: 1.7 Gpair/s with 2 chunks, 2.35 with 4, 1.2 serial).
-    nch = 2 * nth if (parallel and nth > 1) else None
+    nch = 2 * nth if (parallel and nth > 1 and network is None) else None
     out = np.empty((t_eval.size, m))
     ylast, evy, nf = np.empty(m), np.zeros(m), np.zeros(m + 2)
     ii, ff = np.zeros(_NI, dtype=np.int64), np.zeros(_NF)
@@ -2416,7 +2608,8 @@ def solve_compiled(
     nef, nei = _ext_sizes(p.centers.shape[0])
     ext_f, ext_i = np.zeros(nef), np.zeros(nei, dtype=np.int64)
     args = (code, t_eval, y0, float(rtol), float(atol), dtv, dt_given, float(max_step))
-    args += (int(max_steps), p, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True, ext_f, ext_i)
+    args += (int(max_steps), p, network, nch, out, 1, ylast, evy, nf, ii, ff, ctl, 0, True)
+    args += (ext_f, ext_i)
     _WATCH.call(_solve_one, args, ctl, progress)
     _raise_if_interrupted(ii[I_STATUS])
     _count_start(p, t_eval[0], y0[None, :], ii[None, :])

@@ -51,14 +51,18 @@ from .dense import (
     TERM_SLOTS,
     WS_CN,
     _formation_block,
+    _law_range,
+    _net_apply,
+    _view,
     _workspace,
     params_from_scenario,
 )
 from .dense import _rhs_ws as _rhs
 from .filters import CBF_COUNT_LAST, SAT_NONE
+from .network import P_SEND, net_breakpoint
 from .qp import CBF_OK
 
-__all__ = ["supported", "term_names", "series_compiled", "batch_series"]
+__all__ = ["supported", "term_names", "series_compiled", "batch_series", "network_inputs"]
 
 _X = WS_X
 
@@ -536,5 +540,102 @@ def batch_run_series(scal, clear, inside, b: int, k: int):
 
 # Every cached kernel above is keyed on all the compiled sources (backends._cache).
 from ._cache import stamp  # noqa: E402
+
+# ----------------------------------------------------------------------------------
+# the inputs of a run with a network (docs/equations.md §11)
+# ----------------------------------------------------------------------------------
+
+
+@njit(**_HOT)
+def _network_samples(t, Y, p, q, ws, out, terms, unom, uapp):
+    """Each sample's inputs as the run applied them, from the known states.
+
+    Sampled links: the held packets are replayed from the run's broadcasts
+    (``q.sent``), right-continuous (an arrival at the sample's time counts), and so is
+    the actuator's hold period. Continuous links: the delayed states recorded at each
+    sample (``q.rec_dly``). The terms are each agent's own row of the law on its view
+    (:func:`~formsim.backends.dense._law_range`), ``unom`` their sum, ``uapp`` the
+    applied input (filters and the actuator's disturbance included).
+    """
+    n, d = p.n, p.d
+    nd = n * d
+    for k in range(t.size):
+        y = Y[k]
+        if q.mode == 2 or q.act_noise.shape[0] > 0:
+            net_breakpoint(q, t[k], y, n, d)
+        if q.mode == 1:
+            for lag in range(q.lags.size):
+                for j in range(y.size):
+                    q.dly[lag, j] = q.rec_dly[k, lag, j]
+        if q.mode == 0:
+            _rhs(t[k], y, p, ws, out)
+        else:
+            for i in range(n):
+                _view(i, y, q, n, d)
+                _law_range(t[k], q.seen, p, ws, out, i, i + 1, p.rival_on)
+        _read_terms(p, y, ws, out, terms, k)
+        for i in range(n):
+            for c in range(d):
+                un = terms[0, k, i, c]
+                for j in range(1, terms.shape[0]):
+                    un = un + terms[j, k, i, c]
+                unom[k, i, c] = un
+        _net_apply(t[k], y, p, q, ws, out)
+        for i in range(n):
+            for c in range(d):
+                uapp[k, i, c] = out[nd + i * d + c]
+
+
+def network_inputs(scenario, t, x, v, q, params=None):
+    """The inputs a run with a network applied at its samples, compiled.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    t : ndarray, shape (T,)
+    x, v : ndarray, shape (T, n, d)
+        The stored samples.
+    q : NetState
+        The run's network state after the run (:mod:`formsim.backends.network`): its
+        broadcasts and recorded delayed states. A fresh copy replays the arrivals.
+
+    Returns
+    -------
+    (terms, u_nominal, u)
+        ``terms``: name -> ``(T, n, d)`` (:func:`term_names`), each agent's terms on its
+        own view; ``u_nominal`` their sum; ``u`` the applied input (m/s²).
+    """
+    p = params if params is not None else params_from_scenario(scenario)
+    T, n, d = x.shape
+    Y = np.empty((T, 2 * n * d))
+    Y[:, : n * d] = x.reshape(T, n * d)
+    Y[:, n * d :] = v.reshape(T, n * d)
+    # replay: the held packets from the start, the broadcasts as the run recorded them
+    held = q.held.copy()
+    x0, v0 = q.y0[: n * d].reshape(n, d), q.y0[n * d :].reshape(n, d)
+    held[:, :, :d] = x0[None, :, :]
+    held[:, :, d:] = v0[None, :, :]
+    ptr = np.zeros_like(q.ptr)
+    ptr[P_SEND] = q.send.size  # nothing is broadcast again: q.sent is the run's record
+    scratch = {"dly": q.dly.copy(), "seen": q.seen.copy(), "outv": q.outv.copy()}
+    replay = q._replace(held=held, ptr=ptr, **scratch)
+    names = term_names(scenario)
+    terms = np.empty((len(names), T, n, d))
+    unom = np.empty((T, n, d))
+    uapp = np.empty((T, n, d))
+    ws = _workspace(p)
+    _network_samples(
+        np.ascontiguousarray(t, dtype=np.float64),
+        Y,
+        p,
+        replay,
+        ws,
+        np.empty(Y.shape[1]),
+        terms,
+        unom,
+        uapp,
+    )
+    return dict(zip(names, terms, strict=True)), unom, uapp
+
 
 stamp(globals())

@@ -75,6 +75,11 @@ class Outcome(enum.Enum):
     STEP_NONFINITE = ("failed", "non-finite state in the step from t={t:.9g} s")
     ENDED_EARLY = ("failed", "integration ended before the last output time")
     INITIAL_NONFINITE = ("failed", "non-finite right-hand side at the initial state (t={t:g} s)")
+    HISTORY_OVERFLOW = (
+        "failed",
+        "the delay history ({capacity:.0f} steps) ran out at t={t:.6g} s: the steps within "
+        "the longest network.delay outnumber it; loosen time.rtol or shorten network.delay",
+    )
     SAMPLE_NONFINITE = ("failed", "non-finite interpolated state")
     SCIPY_FAILED = ("failed", "scipy solver failed at t={t:.9g} s: {reason}")
     # -- formsim.simulate, packaging the stored samples ---------------------------

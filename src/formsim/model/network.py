@@ -170,6 +170,8 @@ class NetworkPlan(NamedTuple):
         actuator's hold instants.
     seed : int
         ``[network] seed``.
+    act_t : ndarray, shape (Pu,)
+        The start of each actuator hold period, ``k T_u`` (snapped as the breakpoints).
     """
 
     mode: int
@@ -187,6 +189,7 @@ class NetworkPlan(NamedTuple):
     act_noise: np.ndarray
     breakpoints: np.ndarray
     seed: int
+    act_t: np.ndarray
 
 
 # spawn keys of the streams: one per link for losses, one per link for packet noise,
@@ -347,6 +350,7 @@ def network_plan(scenario) -> NetworkPlan:
     bp = bp[np.concatenate([[True], np.diff(bp) > tol])]
     if mode == 2:
         send, arr_t = _snap(send, bp, tol), _snap(arr_t, bp, tol)
+    act_t = _snap(np.arange(act_noise.shape[0], dtype=float) * act_period, bp, tol)
     bp = bp[(bp > 0) & (bp <= t_final)]
     if bp.size > MAX_BREAKPOINTS:
         raise _too_many(bp.size)
@@ -366,6 +370,7 @@ def network_plan(scenario) -> NetworkPlan:
         act_noise,
         np.ascontiguousarray(bp),
         int(net.seed),
+        act_t,
     )
 
 
