@@ -1053,6 +1053,19 @@ def rhs(y, p: CompiledParams, out=None, t: float = 0.0, nchunks: int | None = No
     return out
 
 
+def network_rhs(y, p: CompiledParams, q, t: float = 0.0, out=None):
+    """``f(t, y)`` of the closed loop with known states (docs/equations.md §11) into
+    ``out``: each agent's input on its view, from the known states ``q`` holds now (the
+    held packets ``q.held``, or the delayed states ``q.dly``; not refilled from a history
+    here), plus the actuator disturbance of the hold period ``q.ptr[3]``. The twin of
+    :func:`formsim.model.network.known_control`."""
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    if out is None:
+        out = np.empty_like(y)
+    _net_apply(float(t), y, p, q, _workspace(p), out)
+    return out
+
+
 # ----------------------------------------------------------------------------------
 # integrator pieces
 # ----------------------------------------------------------------------------------
