@@ -425,6 +425,7 @@ def simulate_batch(
     every: int = 1,
     backend: str = "auto",
     block: int = 256,
+    network_seeds=None,
     **options,
 ) -> BatchResult:
     """Simulate one scenario from ``B`` initial states.
@@ -442,6 +443,10 @@ def simulate_batch(
         As for :func:`simulate`; with numba the runs share the cores (threads over runs).
     block : int
         Runs integrated together before their metrics are computed (bounds memory).
+    network_seeds : array_like of int, shape (B,), optional
+        Run ``b``'s ``[network] seed`` (docs/equations.md §11.3-11.4), so that each run
+        draws its own losses and noise; default: the scenario's seed for every run (the
+        same realisation for all).
     **options
         As for :func:`simulate`.
 
@@ -486,18 +491,61 @@ def simulate_batch(
             extra_key="block",
         )
     runs = [scenario.with_state(x0[b], v0[b]) for b in range(x0.shape[0])]
+    if network_seeds is not None:
+        runs = _seeded(runs, network_seeds)
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
     elif scenario.protocol.base != "paper" or network_active(scenario):
         # A rival's compiled constants depend on the run's initial state (Olfati-Saber's
         # γ-agent starts at the mean position, linear consensus aligns its offsets to it),
-        # which the threaded batch, one parameter set for all runs, cannot hold: run by run.
-        # So does a network (its state, draws and history are the run's own).
-        results = (simulate(sc, backend="numba") for sc in runs)
+        # which the threaded batch, one parameter set for all runs, cannot hold; nor can
+        # it a network's state, draws and history, the run's own: run by run, on threads.
+        results = _threaded(runs, block)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")
     with compile_notice():  # one line if this first batch compiles the numba kernels
         return _collect(results, store, every)
+
+
+def _seeded(runs: list, seeds) -> list:
+    """Each run with its own ``[network] seed`` (:func:`simulate_batch`)."""
+    from dataclasses import replace
+
+    seeds = np.asarray(seeds)
+    if seeds.shape != (len(runs),) or not np.issubdtype(seeds.dtype, np.integer):
+        raise FormsimError(
+            "network_seeds", f"must be {len(runs)} integers (one per run), got {describe(seeds)}"
+        )
+    if (seeds < 0).any():
+        raise FormsimError("network_seeds", "must be >= 0 (SeedSequence entropy)")
+    pairs = zip(runs, seeds, strict=True)
+    return [replace(sc, network=replace(sc.network, seed=int(s))) for sc, s in pairs]
+
+
+def _threaded(runs: list, block: int):
+    """:func:`simulate` of each run (compiled), ``numba.get_num_threads()`` at a time on
+    threads (the kernels release the GIL), in order, ``block`` runs in flight at most.
+
+    Ctrl-C stops the batch after the runs in flight (a run off the main thread does not
+    watch for it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numba
+
+    workers = max(1, min(numba.get_num_threads(), len(runs)))
+    if workers == 1:
+        yield from (simulate(sc, backend="numba") for sc in runs)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="formsim-batch") as pool:
+        for lo in range(0, len(runs), block):
+            futures = [pool.submit(simulate, sc, backend="numba") for sc in runs[lo : lo + block]]
+            try:
+                for future in futures:
+                    yield future.result()
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
 
 
 class _Summary(NamedTuple):
