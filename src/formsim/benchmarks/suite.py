@@ -516,6 +516,74 @@ def case_batch(quick: bool = False) -> dict:
     }
 
 
+def case_network(quick: bool = False) -> dict:
+    """``simulate_batch`` of 200 runs of paper-a (RK4, dt 0.01) with a network against the
+    same batch without one (docs/equations.md §11): a delay of 0.1 s on every link (a
+    delay differential equation), and sampled links (period 0.05 s, 10% loss, position
+    noise). End to end, every metric, in one process. ``--quick``: 32 runs.
+    """
+    import numba
+
+    b = 32 if quick else 200
+    base = {"time.method": "rk4", "time.dt": 0.01}
+    variants = {
+        "ideal": base,
+        "delay 0.1 s": {**base, "network.delay": 0.1},
+        "sampled 0.05 s, 10% loss, noise": {
+            **base,
+            "network.period": 0.05,
+            "network.loss": 0.1,
+            "network.noise_position": 0.01,
+        },
+    }
+    rng = np.random.default_rng(np.random.SeedSequence(2020))
+    sc = load_scenario("paper-a", base)
+    x0 = sc.positions + rng.normal(scale=0.5, size=(b, sc.n, sc.dim))
+    v0 = sc.velocities + rng.normal(scale=0.1, size=(b, sc.n, sc.dim))
+    seconds, results = {}, {}
+    for name, over in variants.items():
+        scv = load_scenario("paper-a", over)
+        simulate_batch(scv, x0[:2], v0[:2])  # compile / load the cache
+        t0 = time.perf_counter()
+        results[name] = simulate_batch(scv, x0, v0)
+        seconds[name] = time.perf_counter() - t0
+    # the batch equals looped simulate (the network's runs are run by run on threads)
+    scd = load_scenario("paper-a", variants["delay 0.1 s"])
+    check = simulate(scd.with_state(x0[b - 1], v0[b - 1]))
+    match = bool(np.abs(results["delay 0.1 s"].x_final[b - 1] - check.x[-1]).max() == 0.0)
+    ideal = seconds["ideal"]
+    targets = []
+    for name in list(variants)[1:]:
+        ratio = seconds[name] / ideal
+        targets.append(
+            target_row(
+                f"simulate_batch of {b} paper-a runs, {name} against none",
+                "<= 2x slower",
+                ratio,
+                f"{ratio:.2f}x ({seconds[name]:.2f} s against {ideal:.2f} s)",
+                ratio <= 2.0,
+                f"networked runs go run by run on {numba.get_num_threads()} threads (their "
+                "history and held packets are their own), the ideal batch in one prange "
+                "kernel; the delay caps steps at τ and each right-hand side evaluates the "
+                "law once per receiver on its view",
+                quick=quick,
+            )
+        )
+    return {
+        "runs": b,
+        "quick_runs": quick,
+        "method": "rk4, dt = 0.01",
+        "threads": numba.get_num_threads(),
+        "seconds": seconds,
+        "answers_match": match,
+        "status_counts": {
+            name: {str(s): int((r.status == s).sum()) for s in np.unique(r.status)}
+            for name, r in results.items()
+        },
+        "targets": targets,
+    }
+
+
 # --------------------------------------------------------------------------- rivals
 
 
@@ -804,6 +872,7 @@ CASES = {
     "paper_b": case_paper_b,
     "pairs": case_pairs,
     "batch": case_batch,
+    "network": case_network,
     "rivals": case_rivals,
     "swarm": case_swarm,
     "cold_start": case_cold_start,
