@@ -94,6 +94,18 @@ def _list_column(arr: np.ndarray):
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat.ravel(), pa.float64()))
 
 
+def _network_seeds(scenario, task: dict, s0: int, s1: int):
+    """Sample ``s``'s ``[network] seed`` (docs/equations.md §11.3-11.4), or None without a
+    network: ``SeedSequence([network.seed, sweep seed, s])``, so that each sample draws its
+    own losses and noise and the same ones at every grid point (common random numbers)."""
+    from ...model.network import network_active
+
+    if not network_active(scenario):
+        return None
+    base = (int(scenario.network.seed), int(task["seed"] or 0))
+    return [int(np.random.SeedSequence([*base, s]).generate_state(1)[0]) for s in range(s0, s1)]
+
+
 def _segment_table(task: dict, seg: tuple, table_schema):
     import pyarrow as pa
 
@@ -103,7 +115,7 @@ def _segment_table(task: dict, seg: tuple, table_schema):
     states = [initial_state(scenario, task["init"], task["seed"], point, s) for s in range(s0, s1)]
     x0 = np.stack([s[0] for s in states])
     v0 = np.stack([s[1] for s in states])
-    br = simulate_batch(scenario, x0, v0)
+    br = simulate_batch(scenario, x0, v0, network_seeds=_network_seeds(scenario, task, s0, s1))
     b = s1 - s0
     m = br.metrics
     clear = np.asarray(m["min_obstacle_clearance"], dtype=float)
