@@ -131,7 +131,8 @@ def half_delay(rows: list) -> str:
         if r["rate"] < 0.5:
             if prev is None:
                 return f"below 50% already at τ = {r['value']:g} s"
-            return f"between τ = {prev['value']:g} s ({prev['rate']:.0%}) and {r['value']:g} s ({r['rate']:.0%})"
+            last = f"τ = {prev['value']:g} s ({prev['rate']:.0%})"
+            return f"between {last} and {r['value']:g} s ({r['rate']:.0%})"
         prev = r
     return f"not below 50% up to τ = {rows[-1]['value']:g} s" if rows else "not measured"
 
