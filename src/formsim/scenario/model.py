@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import copy
 import difflib
+import numbers
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from ..checks import bounded, describe, real_array
+from ..checks import bounded, describe, real_array, real_scalar
 from ..errors import FormsimError, ScenarioError
 from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
+from ..model.network import GilbertElliott, Network
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
 from ..model.sparse import SparseFormation, SparseGraph, template_distances
@@ -26,6 +28,7 @@ from .budget import check_memory, check_sparse_memory, check_work, output_sample
 from .generators import SPARSE_MIN_AGENTS, generate_obstacles, grid_points, knn_edges
 from .schema import (
     GENERATOR_KEYS,
+    LOSS_KEYS,
     SCHEMA,
     TEMPLATE_GENERATOR_KEYS,
     VELOCITY_GENERATOR_KEYS,
@@ -114,10 +117,25 @@ class ProtocolConfig:
 
 @dataclass(frozen=True)
 class Actuator:
-    """``[actuator]``: saturation ``‖u_i‖ <= u_max`` (``"norm"``) or per component."""
+    """``[actuator]``: saturation (docs/equations.md §14) and input noise (§11).
+
+    Attributes
+    ----------
+    u_max : float or None
+        Input limit (m/s²): ``‖u_i‖ <= u_max`` (``"norm"``) or per component; None: none.
+    saturation : {"norm", "component"}
+    noise : float
+        ``σ_u`` (m/s²): each agent's input gets a Gaussian disturbance of this standard
+        deviation per coordinate, held over each ``period``; 0: none.
+    period : float or None
+        ``T_u`` (s), the hold time of the disturbance (needed when ``noise > 0``; alone,
+        it has no effect).
+    """
 
     u_max: float | None = None
     saturation: str = "norm"
+    noise: float = 0.0
+    period: float | None = None
 
 
 @dataclass(frozen=True)
@@ -146,6 +164,8 @@ class Scenario:
     formation : Formation
     pairs : {"all", "graph"}
         Which pairs the formation law sums over (docs/equations.md §5).
+    network : Network
+        ``[network]`` (docs/equations.md §11); every feature off by default.
     obstacles : tuple of Obstacle
     reference : Reference or None
     collision_distance : float
@@ -166,6 +186,7 @@ class Scenario:
     formation: Formation
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     actuator: Actuator = field(default_factory=Actuator)
+    network: Network = field(default_factory=Network)
     pairs: str = "all"
     obstacles: tuple[Obstacle, ...] = ()
     reference: Reference | None = None
@@ -265,10 +286,11 @@ class Scenario:
         if self.sparse:
             k = int(np.diff(self.graph.indptr).max()) if self.graph.nnz else 1
             _check_sparse_supported(
-                time, self.protocol, self.actuator, self.reference, 0.0, self.dim
+                time, self.protocol, self.actuator, self.reference, 0.0, self.dim, self.network
             )
             check_sparse_memory(self.n, self.dim, samples, k, len(self.obstacles), n_key=key)
             return replace(self, time=time)
+        _check_network_time(time, self.network, self.n)
         check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
         out = replace(self, time=time)
         check_work(out, n_key=key)
@@ -302,8 +324,19 @@ class Scenario:
         for key, opts in self.protocol.options.items():
             if opts:
                 d["protocol"][key] = dict(opts)
-        if self.actuator.u_max is not None:
-            d["actuator"] = {"u_max": self.actuator.u_max, "saturation": self.actuator.saturation}
+        act = self.actuator
+        actuator: dict[str, Any] = {}
+        if act.u_max is not None:
+            actuator.update(u_max=act.u_max, saturation=act.saturation)
+        if act.noise != 0:
+            actuator["noise"] = act.noise
+        if act.period is not None:
+            actuator["period"] = act.period
+        if actuator:
+            d["actuator"] = actuator
+        network = _network_to_dict(self.network)
+        if network:
+            d["network"] = network
         if self.source is not None:
             if "obstacles" in self.source:
                 d["obstacles"] = copy.deepcopy(self.source["obstacles"])
@@ -406,6 +439,7 @@ def _check_parts(sc: Scenario) -> None:
         "formation": (Formation, SparseFormation),
         "protocol": ProtocolConfig,
         "actuator": Actuator,
+        "network": Network,
         "obstacles": tuple,
     }
     for key, cls in kinds.items():
@@ -432,6 +466,11 @@ def _check_parts(sc: Scenario) -> None:
     if sc.formation.n != n or sc.formation.dim != d:
         raise ScenarioError(
             "formation", f"is for {sc.formation.n} agents in {sc.formation.dim}-D, not {n} in {d}-D"
+        )
+    delay = sc.network.delay
+    if isinstance(delay, np.ndarray) and delay.shape != (n, n):
+        raise ScenarioError(
+            "network.delay", f"has shape {delay.shape}; expected a number or {n} x {n}"
         )
     if sc.pairs not in ("all", "graph"):
         raise ScenarioError("formation.pairs", f"({sc.pairs!r}) must be 'all' or 'graph'")
@@ -835,11 +874,195 @@ def _protocol_from_dict(p: dict) -> ProtocolConfig:
 
 
 def _actuator_from_dict(a: dict) -> Actuator:
+    """``[actuator]``: saturation (§14.1) and the held input noise (§11.4), validated.
+
+    ``u_max`` is needed with ``saturation``; ``noise > 0`` needs ``period``.
+    """
     if not a:
         return Actuator()
-    u_max = _number(a, "u_max", "actuator", positive=True)
-    mode = _string(a, "saturation", "actuator", "norm", choices=("norm", "component"))
-    return Actuator(u_max, mode)
+    u_max, mode = None, "norm"
+    if "u_max" in a or "saturation" in a:
+        if "u_max" not in a:
+            raise ScenarioError(
+                "actuator.u_max", "missing required key (actuator.saturation needs the limit)"
+            )
+        u_max = _number(a, "u_max", "actuator", positive=True)
+        mode = _string(a, "saturation", "actuator", "norm", choices=("norm", "component"))
+    noise = _number(a, "noise", "actuator", 0.0, nonnegative=True)
+    period = _number(a, "period", "actuator", positive=True) if "period" in a else None
+    if noise > 0 and period is None:
+        raise ScenarioError(
+            "actuator.noise",
+            f"({noise:g}) needs actuator.period: the disturbance is held over each period "
+            "T_u (docs/equations.md §11); set actuator.period (s) or actuator.noise = 0",
+        )
+    return Actuator(u_max, mode, noise, period)
+
+
+#: ``[network] seed`` is below this: a TOML integer is a signed 64-bit one.
+SEED_LIMIT = 2**63
+
+
+def _network_from_dict(sec: dict, n: int) -> Network:
+    """``[network]`` (docs/equations.md §11), validated; every key optional.
+
+    Parameters
+    ----------
+    sec : dict
+        The ``[network]`` table as given (empty: the ideal network).
+    n : int
+        Number of agents, the size of a delay matrix.
+
+    Returns
+    -------
+    Network
+        ``delay`` a float (s) or a read-only ``(n, n)`` float array: ``delay[i, j]`` is
+        the delay of what agent ``i`` receives from agent ``j``. Its diagonal is not read
+        (an agent knows its own state exactly) and is stored as 0.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key: a value out of range, an unknown key of a ``loss`` table, or a
+        key that needs another one (``loss > 0`` or a two-state channel, and
+        ``noise_position`` or ``noise_velocity > 0``, need ``period``).
+    """
+    w = "network"
+    raw = sec.get("delay", 0.0)
+    if isinstance(raw, list | tuple | np.ndarray):
+        tau = real_array("network.delay", raw)
+        if tau.shape != (n, n):
+            shape = " x ".join(str(k) for k in tau.shape) or "a number"
+            raise ScenarioError(
+                "network.delay",
+                f"must be a number or an {n} x {n} matrix ({n} agents; row i, column j is "
+                f"the delay of what agent i receives from agent j), got shape {shape}",
+            )
+        bad = np.argwhere(tau < 0)
+        if bad.size:
+            i, j = (int(k) for k in bad[0])
+            raise ScenarioError(
+                "network.delay",
+                f"entry [{i}][{j}] is {tau[i, j]:g}; every delay must be >= 0 s",
+            )
+        tau = np.array(tau, dtype=float)
+        np.fill_diagonal(tau, 0.0)
+        tau.setflags(write=False)
+        delay: float | np.ndarray = tau
+    else:
+        if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
+            raise ScenarioError(
+                "network.delay",
+                f"expected a number (s) or an {n} x {n} matrix, got {describe(raw)}",
+            )
+        delay = real_scalar("network.delay", raw, nonnegative=True)
+    period = _number(sec, "period", w, positive=True) if "period" in sec else None
+    raw = sec.get("loss", 0.0)
+    if isinstance(raw, dict):
+        for key in raw:
+            if key not in LOSS_KEYS:
+                raise unknown_key(key, LOSS_KEYS, "network.loss.")
+        p_fail = _number(raw, "p_fail", "network.loss")
+        if not 0 <= p_fail <= 1:
+            raise ScenarioError(
+                "network.loss.p_fail",
+                f"({p_fail:g}) must lie in [0, 1]: the probability that a good link turns "
+                "bad from one broadcast to the next",
+            )
+        p_recover = _number(raw, "p_recover", "network.loss")
+        if not 0 < p_recover <= 1:
+            raise ScenarioError(
+                "network.loss.p_recover",
+                f"({p_recover:g}) must lie in (0, 1]: the probability that a bad link "
+                "recovers from one broadcast to the next (0 would keep it down for ever)",
+            )
+        loss: float | GilbertElliott = GilbertElliott(p_fail, p_recover)
+    else:
+        if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
+            raise ScenarioError(
+                "network.loss",
+                "expected a probability in [0, 1) or a table "
+                f"{{ p_fail = ..., p_recover = ... }}, got {describe(raw)}",
+            )
+        loss = real_scalar("network.loss", raw)
+        if not 0 <= loss < 1:
+            raise ScenarioError(
+                "network.loss",
+                f"({loss:g}) must lie in [0, 1): the probability that a packet is lost "
+                "(with 1 no packet would ever arrive)",
+            )
+    sx = _number(sec, "noise_position", w, 0.0, nonnegative=True)
+    sv = _number(sec, "noise_velocity", w, 0.0, nonnegative=True)
+    seed = _integer(sec, "seed", w, 0)
+    if seed >= SEED_LIMIT:
+        raise ScenarioError(
+            "network.seed", f"({describe(seed)}) must be below 2**63 (a TOML integer)"
+        )
+    if period is None:
+        if isinstance(loss, GilbertElliott) or loss > 0:
+            what = "a two-state channel" if isinstance(loss, GilbertElliott) else f"{loss:g}"
+            raise ScenarioError(
+                "network.loss",
+                f"({what}) needs network.period: packets are lost only on sampled links "
+                "(docs/equations.md §11); set network.period = T_s (s) or network.loss = 0",
+            )
+        for key, sigma in (("noise_position", sx), ("noise_velocity", sv)):
+            if sigma > 0:
+                raise ScenarioError(
+                    f"network.{key}",
+                    f"({sigma:g}) needs network.period: the error is drawn once per received "
+                    "packet, and only sampled links send packets (docs/equations.md §11); "
+                    f"set network.period = T_s (s) or network.{key} = 0",
+                )
+    return Network(delay, period, loss, sx, sv, seed)
+
+
+def _network_to_dict(net: Network) -> dict:
+    """``[network]`` as plain data: only the keys that differ from their defaults."""
+    out: dict[str, Any] = {}
+    if isinstance(net.delay, np.ndarray):
+        out["delay"] = net.delay.tolist()
+    elif net.delay != 0:
+        out["delay"] = float(net.delay)
+    if net.period is not None:
+        out["period"] = float(net.period)
+    if isinstance(net.loss, GilbertElliott):
+        out["loss"] = {"p_fail": float(net.loss.p_fail), "p_recover": float(net.loss.p_recover)}
+    elif net.loss != 0:
+        out["loss"] = float(net.loss)
+    if net.noise_position != 0:
+        out["noise_position"] = float(net.noise_position)
+    if net.noise_velocity != 0:
+        out["noise_velocity"] = float(net.noise_velocity)
+    if net.seed != 0:
+        out["seed"] = int(net.seed)
+    return out
+
+
+def _smallest_delay(net: Network, n: int) -> float:
+    """The smallest positive ``τ_ij`` over the links ``i != j`` (s); inf if none."""
+    if isinstance(net.delay, np.ndarray):
+        tau = net.delays(n)
+        pos = tau[tau > 0]
+        return float(pos.min()) if pos.size else np.inf
+    return float(net.delay) if net.delay > 0 and n > 1 else np.inf
+
+
+def _check_network_time(time: TimeConfig, net: Network, n: int) -> None:
+    """Refuse rk4 steps longer than the smallest delay (§11.1).
+
+    The delayed states are read from the run's history and its discontinuities sit at
+    multiples of each delay: the fixed-step integrator must step onto them.
+    """
+    if time.method != "rk4":
+        return
+    tau = _smallest_delay(net, n)
+    if time.dt > tau:
+        raise ScenarioError(
+            "time.dt",
+            f"({time.dt:g}) must be at most the smallest positive network.delay, {tau:g} s, "
+            "for rk4; lower time.dt or use dopri5",
+        )
 
 
 def scenario_from_dict(data: dict) -> Scenario:
@@ -914,6 +1137,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
     pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
     protocol = _protocol_from_dict(data.get("protocol", {}))
     actuator = _actuator_from_dict(data.get("actuator", {}))
+    network = _network_from_dict(data.get("network", {}), n)
     obstacles = []
     for k, ob in enumerate(obs_list):
         where = f"obstacles[{k}]"
@@ -978,9 +1202,12 @@ def _scenario_from_dict(data: dict) -> Scenario:
     ftol = _number(msec, "formation_tolerance", "metrics", 0.05, positive=True)
     vtol = _number(msec, "velocity_tolerance", "metrics", 0.05, positive=True)
     if sparse:
-        _check_sparse_supported(time, protocol, actuator, reference, collision_distance, dim)
+        _check_sparse_supported(
+            time, protocol, actuator, reference, collision_distance, dim, network
+        )
         check_start_sparse(positions, obstacles, protocol, formation, graph)
     else:
+        _check_network_time(time, network, n)
         check_start(
             positions, obstacles, collision_distance, protocol, formation, graph.adjacency, pairs
         )
@@ -1000,6 +1227,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
         formation=formation,
         protocol=protocol,
         actuator=actuator,
+        network=network,
         pairs=pairs,
         obstacles=tuple(obstacles),
         reference=reference,
@@ -1061,8 +1289,15 @@ def _sparse_parts(gsec: dict, points: np.ndarray):
     return graph, SparseFormation(points, h)
 
 
-def _check_sparse_supported(time, protocol, actuator, reference, collision_distance, dim):
-    """Refuse what the sparse engine cannot run (:mod:`formsim.backends.sparse`), by key."""
+def _check_sparse_supported(
+    time, protocol, actuator, reference, collision_distance, dim, network: Network | None = None
+):
+    """Refuse what the sparse engine cannot run (:mod:`formsim.backends.sparse`), by key.
+
+    Among them every feature of ``[network]`` and the actuator noise (§11.1-11.4): the
+    sparse engine does not model the network (a ``seed`` alone, or ``actuator.period``
+    without noise, changes nothing and passes).
+    """
     why = "is stored sparsely (more than 1000 agents, graph.knn, formation.pairs = 'graph')"
     if time.method != "rk4":
         raise ScenarioError(
@@ -1087,6 +1322,22 @@ def _check_sparse_supported(time, protocol, actuator, reference, collision_dista
         )
     if dim > 3:
         raise ScenarioError("agents.dim", f"({dim}) the sparse engine runs d = 1, 2 or 3")
+    net = network if network is not None else Network()
+    features = (
+        ("network.delay", isinstance(net.delay, np.ndarray) or net.delay > 0),
+        ("network.period", net.period is not None),
+        ("network.loss", isinstance(net.loss, GilbertElliott) or net.loss > 0),
+        ("network.noise_position", net.noise_position > 0),
+        ("network.noise_velocity", net.noise_velocity > 0),
+        ("actuator.noise", actuator.noise > 0),
+    )
+    for key, on in features:
+        if on:
+            raise ScenarioError(
+                key,
+                f"the sparse engine does not model the network yet: the scenario {why}; "
+                f"remove {key} (or use at most 1000 agents)",
+            )
 
 
 def check_start(

@@ -17,6 +17,7 @@ __all__ = [
     "GENERATOR_KEYS",
     "VELOCITY_GENERATOR_KEYS",
     "TEMPLATE_GENERATOR_KEYS",
+    "LOSS_KEYS",
     "set_dotted",
     "check_keys",
     "unknown_key",
@@ -61,7 +62,16 @@ SCHEMA: dict[str, Any] = {
         "kernel": None,
         **{proto: dict.fromkeys(opts) for proto, opts in PROTOCOL_OPTIONS.items()},
     },
-    "actuator": {"u_max": None, "saturation": None},
+    "actuator": {"u_max": None, "saturation": None, "noise": None, "period": None},
+    # §11.1-11.4; ``loss`` is a number or a table of LOSS_KEYS (checked by its reader).
+    "network": {
+        "delay": None,
+        "period": None,
+        "loss": None,
+        "noise_position": None,
+        "noise_velocity": None,
+        "seed": None,
+    },
     "obstacles": [
         {
             "center": None,
@@ -77,6 +87,9 @@ SCHEMA: dict[str, Any] = {
     "events": {"collision_distance": None},
     "metrics": {"formation_tolerance": None, "velocity_tolerance": None},
 }
+#: The keys of a two-state loss channel, ``network.loss = { p_fail = ..., p_recover = ... }``
+#: (:class:`formsim.model.network.GilbertElliott`).
+LOSS_KEYS = {"p_fail": None, "p_recover": None}
 #: The keys of a generator table of ``agents.positions``: a box, a jittered grid, or around
 #: the formation.
 GENERATOR_KEYS = {
