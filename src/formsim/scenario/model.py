@@ -935,8 +935,8 @@ def _network_from_dict(sec: dict, n: int) -> Network:
             shape = " x ".join(str(k) for k in tau.shape) or "a number"
             raise ScenarioError(
                 "network.delay",
-                f"must be a number or an {n} x {n} matrix ({n} agents; row i, column j is "
-                f"the delay of what agent i receives from agent j), got shape {shape}",
+                f"must be a number or a matrix of shape {n} x {n} ({n} agents; row i, "
+                f"column j is the delay of what agent i receives from agent j), got shape {shape}",
             )
         bad = np.argwhere(tau < 0)
         if bad.size:
@@ -953,7 +953,7 @@ def _network_from_dict(sec: dict, n: int) -> Network:
         if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
             raise ScenarioError(
                 "network.delay",
-                f"expected a number (s) or an {n} x {n} matrix, got {describe(raw)}",
+                f"expected a number (s) or a matrix of shape {n} x {n}, got {describe(raw)}",
             )
         delay = real_scalar("network.delay", raw, nonnegative=True)
     period = _number(sec, "period", w, positive=True) if "period" in sec else None
