@@ -437,3 +437,10 @@ def test_cli_sweep_grid_refuses_a_loss_without_period():
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "--grid network.loss=0,0.1" in lines[0]
     assert "network.loss (0.1) needs network.period" in lines[0]
+
+
+def test_numpy_values_from_python_are_read():
+    sc = load_scenario("paper-b", {"network.delay": np.array(0.2), "network.seed": np.int64(4)})
+    assert type(sc.network.delay) is float and sc.network.delay == 0.2 and sc.network.seed == 4
+    tau = load_scenario("paper-b", {"network.delay": np.full((4, 4), 0.2)}).network.delay
+    assert np.array_equal(tau, np.where(np.eye(4, dtype=bool), 0.0, 0.2))

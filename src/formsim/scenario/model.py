@@ -929,6 +929,8 @@ def _network_from_dict(sec: dict, n: int) -> Network:
     """
     w = "network"
     raw = sec.get("delay", 0.0)
+    if isinstance(raw, np.ndarray) and raw.ndim == 0:
+        raw = raw.item()  # a numpy scalar given from Python: a number
     if isinstance(raw, list | tuple | np.ndarray):
         tau = real_array("network.delay", raw)
         if tau.shape != (n, n):
