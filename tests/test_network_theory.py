@@ -21,7 +21,9 @@ known states is linear, so that
   stationary covariance on the disagreement subspace (the consensus mode random-walks)
   solves the discrete Lyapunov equation; one long run, batch means;
 * the delay differential equation (§11.1) with constant history is solved exactly by the
-  method of steps (a block-bidiagonal linear ODE per delay interval, matrix exponentials).
+  method of steps (a block-bidiagonal linear ODE per delay interval, matrix exponentials);
+  with a delay per link, by the method of steps with scipy's DOP853 between the
+  propagated breakpoints.
 
 The graph is the directed ring (``graph.kind = "ring"``: agent ``i`` receives from
 ``i - 1``, the paper's eq. 25), so that ``A`` is a circulant with eigenvalues the 4th roots
@@ -38,6 +40,7 @@ import math
 import numpy as np
 import pytest
 from scipy import stats
+from scipy.integrate import solve_ivp
 from scipy.linalg import expm, null_space, orthogonal_procrustes, solve_discrete_lyapunov
 from scipy.optimize import brentq
 
@@ -540,6 +543,63 @@ def test_delayed_runs_match_the_method_of_steps():
     # dopri5 against rk4 on the shared samples
     np.testing.assert_allclose(r4.t[::5], r5.t, rtol=0, atol=1e-12)
     assert np.abs(r5.x - r4.x[::5]).max() < 1e-9
+
+
+#: Per-link delays on the ring: ``LINK_TAU[i]`` on link ``(i, i - 1)`` (s).
+LINK_TAU = np.array([0.3, 0.5, 0.3, 0.7])
+
+
+def per_link_reference(y0, times, t_final=5.0, k_p=K_P2, k_v=K_V2):
+    """The DDE with a delay per link, ``y(s) = y0`` for ``s <= 0``, by the method of steps
+    with a numerical ODE: scipy's DOP853 (rtol = atol = 1e-13) between consecutive
+    propagated breakpoints ``Σ_m k_m τ_m`` (each interval shorter than every delay, so
+    the delayed states come from the dense output of earlier intervals)."""
+    m0, _ = blocks(k_p, k_v)
+    level, marks = {0.0}, {0.0, t_final}
+    while level:
+        level = {a + b for a in level for b in np.unique(LINK_TAU) if a + b < t_final}
+        marks |= level
+    marks = np.array(sorted(marks))
+    assert np.diff(marks).max() <= LINK_TAU.min()
+    pieces = []
+
+    def past(t):
+        if t <= 0:
+            return y0
+        for a, sol in reversed(pieces):
+            if t >= a:
+                return sol(t).reshape(y0.shape)
+        raise AssertionError(t)
+
+    def rhs(t, y):
+        out = m0 @ y.reshape(y0.shape)
+        for i in range(N):
+            yd, j = past(t - LINK_TAU[i]), (i - 1) % N
+            out[N + i] += k_p * yd[j] + k_v * yd[N + j]
+        return out.ravel()
+
+    y = y0.ravel()
+    for a, b in zip(marks[:-1], marks[1:], strict=True):
+        sol = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=1e-13, atol=1e-13, dense_output=True)
+        pieces.append((a, sol.sol))
+        y = sol.y[:, -1]
+    return np.array([past(t) for t in times])
+
+
+@pytest.mark.parametrize("method", ["dopri5", "rk4"])
+def test_per_link_delays_match_the_method_of_steps(method):
+    """Three distinct delays (sums of them up to DISCONTINUITY_ORDER are stepped onto).
+    Measured: 2.2e-11 (dopri5 at 1e-11) and 3.5e-12 (rk4, dt = 0.005)."""
+    tau = np.zeros((N, N))
+    tau[np.arange(N), (np.arange(N) - 1) % N] = LINK_TAU
+    dt, tol = (0.05, 1e-11) if method == "dopri5" else (0.005, 1e-8)
+    sc = with_network(scenario(K_P2, K_V2, 5.0, dt, method=method, tol=tol), delay=tau)
+    r = fs.simulate(sc)
+    assert r.status == "ok" and r.stats["backend"] == "numba"
+    p = offsets(sc)
+    ref = per_link_reference(np.concatenate([sc.positions - p, sc.velocities]), r.t)
+    np.testing.assert_allclose(r.x - p, ref[:, :N], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r.v, ref[:, N:], rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("method", ["dopri5", "rk4"])
