@@ -197,6 +197,29 @@ def test_octahedron_3d_paper_gains_do_not_form_in_time(run):
     assert r.metrics["formation_error"] == pytest.approx(2.3, abs=0.05)
 
 
+# -- octahedron-delay --------------------------------------------------------------------
+
+
+def test_octahedron_delay_is_octahedron_3d_with_a_delay():
+    sc = fs.load_scenario("octahedron-delay")
+    base = fs.load_scenario("octahedron-3d")
+    assert sc.network.delay == 0.15 and sc.network.period is None
+    assert np.array_equal(sc.positions, base.positions)
+    assert np.array_equal(sc.formation.distances, base.formation.distances)
+    assert (sc.protocol.a, sc.protocol.beta) == (base.protocol.a, base.protocol.beta)
+
+
+def test_octahedron_delay_fails_from_the_delay_alone():
+    """As its description says: the same run forms without the delay and collides with
+    it (the delayed run is sensitive, so only the outcome is pinned, not its time)."""
+    sc = fs.load_scenario("octahedron-delay")
+    delayed = fs.simulate(sc)
+    assert delayed.status == "collision" and delayed.stats["backend"] == "numba"
+    assert delayed.metrics["convergence_time"] is None
+    ideal = fs.simulate(fs.load_scenario("octahedron-delay", {"network.delay": 0.0}))
+    assert ideal.status == "ok" and ideal.metrics["formation_error"] < 0.05
+
+
 # -- swarm-24 ---------------------------------------------------------------------------
 
 
