@@ -62,6 +62,9 @@ class Result:
     u_nominal : ndarray, shape (T, n, d)
         The protocol's input before actuator saturation or the CBF filter (the sum of
         ``u_terms``); equal to ``u`` when neither applies.
+    network : dict or None
+        What the network did (§11.1-11.4): :func:`formsim.metrics_network.network_report`
+        of the run's plan; None for a run without a network or actuator noise.
     """
 
     scenario: object
@@ -77,6 +80,7 @@ class Result:
     event: EventInfo | None = None
     stats: dict = field(default_factory=dict)
     u_nominal: np.ndarray | None = None
+    network: dict | None = None
 
     @property
     def ok(self) -> bool:

@@ -76,6 +76,31 @@ def run(scenario, out, sets, no_plots, animate, gif_size, gif_fps, gif_trail, fo
     sys.exit(EXIT_OK if result.status == "ok" else EXIT_EVENT)
 
 
+def network_line(report: dict) -> str:
+    """One line of :func:`formsim.metrics_network.network_report`: packets delivered and
+    lost, the lost fraction, the mean and max age of held information, the noise RMS."""
+
+    def num(value, unit: str) -> str:
+        return "n/a" if value is None else f"{value:.4g} {unit}"
+
+    parts = [report["mode"]]
+    p = report["packets"]
+    if p is not None:
+        frac = "n/a" if p["lost_fraction"] is None else f"{100 * p['lost_fraction']:.3g} %"
+        parts.append(f"{p['delivered_total']:,} delivered, {p['lost_total']:,} lost ({frac})")
+    age = report["age"]
+    parts.append(f"age mean {num(age['mean'], 's')}, max {num(age['max'], 's')}")
+    noise = report["noise"]
+    rms = [
+        f"{key} {noise[key]['rms']:.4g} {unit}"
+        for key, unit in (("position", "m"), ("velocity", "m/s"), ("actuator", "m/s²"))
+        if noise[key]["rms"] is not None
+    ]
+    if rms:
+        parts.append("noise RMS " + ", ".join(rms))
+    return "; ".join(parts)
+
+
 def run_one(
     sc,
     out: Path,
@@ -120,6 +145,8 @@ def run_one(
             for k, c in m["claims"].items()
         )
         echo(f"  claims                {claims}")
+        if getattr(result, "network", None) is not None:
+            echo(f"  network               {network_line(result.network)}")
         st = result.stats
         note = {
             "compiled": " (includes compiling the numba kernels: a first run)",

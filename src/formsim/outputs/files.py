@@ -16,7 +16,15 @@ from .. import __version__
 from ..results import Result
 from .atomic import FreshDir, atomic_write
 
-__all__ = ["summary_dict", "write_run", "write_run_into", "SUMMARY_KEYS", "RUN_OUTPUTS"]
+__all__ = [
+    "summary_dict",
+    "network_summary",
+    "write_run",
+    "write_run_into",
+    "SUMMARY_KEYS",
+    "RUN_OUTPUTS",
+    "NETWORK_LINKS_MAX",
+]
 
 RUN_OUTPUTS = (
     "summary.json",
@@ -45,6 +53,26 @@ SUMMARY_KEYS = (
 )
 
 
+#: ``summary.json``'s ``network`` block holds the ``n x n`` per-link lists up to this many
+#: agents (3 n² numbers); above, they are null (``network.per_link`` false).
+NETWORK_LINKS_MAX = 100
+
+
+def network_summary(report: dict, n: int) -> dict:
+    """``summary.json``'s ``network`` block: the report of
+    :func:`formsim.metrics_network.network_report` without its ``age_series`` (data for
+    ``network.png``), and without the ``n x n`` lists past :data:`NETWORK_LINKS_MAX`
+    agents (a summary, not the data)."""
+    block = {k: v for k, v in report.items() if k != "age_series"}
+    keep = n <= NETWORK_LINKS_MAX
+    block["per_link"] = keep
+    if not keep:
+        if block.get("packets") is not None:
+            block["packets"] = {**block["packets"], "delivered": None, "lost": None}
+        block["age"] = {**block["age"], "mean_per_link": None}
+    return block
+
+
 #: ``summary.json``'s ``final`` for a scenario stored sparsely: where the final state is.
 FINAL_POINTER = {"file": "trajectory.npz", "x": "x_final", "v": "v_final"}
 
@@ -65,7 +93,7 @@ def summary_dict(result: Result) -> dict:
         # n x d numbers of a large swarm are data, not a summary: they go in the npz
         # (write_run_into writes them as x_final, v_final), and summary.json points there.
         final = dict(FINAL_POINTER)
-    return {
+    out = {
         "formsim_version": __version__,
         "scenario": sc.name,
         "status": result.status,
@@ -78,6 +106,9 @@ def summary_dict(result: Result) -> dict:
         "event": event,
         "solver": solver,
     }
+    if getattr(result, "network", None) is not None:
+        out["network"] = network_summary(result.network, sc.n)
+    return out
 
 
 def write_trajectory_csv(result: Result, path: Path) -> None:
@@ -210,6 +241,10 @@ def write_run_into(
         from .plotting import save_figures
 
         written += save_figures(result, out)
+    if plots and getattr(result, "network", None) is not None:
+        from .network_figures import save_network_figure
+
+        written.append(save_network_figure(result, out))
     if animate:
         from .animation import save_animation
 
