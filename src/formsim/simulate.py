@@ -148,7 +148,7 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
             tc.max_steps,
             loop=loop,
             progress=progress,
-            network=network,
+            network=None if network is None else network[1],
         )
         after = compile_count(_compiled._solve_one)
         compiled = (
@@ -181,8 +181,9 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
 
 
 def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
-    """The run's :class:`~formsim.backends.network.NetState` (docs/equations.md §11), or
-    None without a network feature; its draws come from ``[network] seed``.
+    """``(plan, state)``: the run's :class:`~formsim.model.network.NetworkPlan` and
+    :class:`~formsim.backends.network.NetState` (docs/equations.md §11), or None without a
+    network feature; its draws come from ``[network] seed``.
 
     Raises
     ------
@@ -204,7 +205,7 @@ def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
     plan = network_plan(scenario)
     n, d = scenario.n, scenario.dim
     tc = scenario.time
-    return net_state(plan, float(t_eval[0]), y0, n, d, int(tc.max_steps), t_eval.size)
+    return plan, net_state(plan, float(t_eval[0]), y0, n, d, int(tc.max_steps), t_eval.size)
 
 
 def _network_series(scenario, ideal: Series, t, x, v, q) -> Series:
@@ -282,7 +283,7 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str, network=No
             if isinstance(protocol, CBFFilter):
                 protocol.infeasible += int(flags.sum())
             if network is not None:
-                series = _network_series(scenario, series, t, x, v, network)
+                series = _network_series(scenario, series, t, x, v, network[1])
             return series
     return series_numpy(scenario, protocol, t, x, v, filtered)
 
@@ -390,6 +391,12 @@ def _package(
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
+    report = None
+    if network is not None:  # what the network did, up to the end of the run (or its event)
+        from .metrics_network import network_report
+
+        t_end = float(event.t) if event is not None else float(t[-1])
+        report = network_report(network[0], t_end, scenario.n, scenario.dim)
     stats = {
         "method": tc.method,
         "backend": engine,
@@ -413,6 +420,7 @@ def _package(
         event,
         stats,
         series.u_nominal,
+        network=report,
     )
 
 
