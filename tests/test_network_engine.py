@@ -181,3 +181,50 @@ def test_batch_with_a_network_equals_looped_simulate():
     for b in range(3):
         r = formsim.simulate(sc.with_state(x0[b], v0[b]))
         np.testing.assert_array_equal(batch.x_final[b], r.x[-1])
+
+
+@pytest.mark.parametrize(
+    ("over", "field", "words"),
+    [
+        ({"network.delay": 1e-9}, "network.delay", "more than 5,000,000"),
+        ({"network.delay": 1e-4}, "network.delay", "needs at least"),
+        ({"network.period": 1e-5, "time.t_final": 10.0}, "network.period", "time.max_steps"),
+    ],
+)
+def test_a_network_no_run_could_finish_is_refused_in_one_line(over, field, words):
+    sc = formsim.load_scenario("paper-b", {"time.max_steps": 100_000, **over})
+    with pytest.raises(formsim.ScenarioError) as err:
+        formsim.simulate(sc)
+    assert err.value.field == field and words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_batch_network_seeds_give_each_run_its_own_draws():
+    sc = formsim.load_scenario(
+        "paper-b", {"time.t_final": 2.0, "network.period": 0.05, "network.loss": 0.5}
+    )
+    x0 = np.repeat(sc.positions[None], 3, axis=0)
+    v0 = np.repeat(sc.velocities[None], 3, axis=0)
+    same = formsim.simulate_batch(sc, x0, v0)
+    assert np.array_equal(same.x_final[0], same.x_final[1])
+    own = formsim.simulate_batch(sc, x0, v0, network_seeds=[5, 6, 5])
+    assert not np.array_equal(own.x_final[0], own.x_final[1])
+    assert np.array_equal(own.x_final[0], own.x_final[2])
+    alone = formsim.simulate(
+        dataclasses.replace(sc, network=dataclasses.replace(sc.network, seed=6))
+    )
+    np.testing.assert_array_equal(own.x_final[1], alone.x[-1])
+    for bad in ([1, 2], [1.5, 2, 3], [-1, 0, 0]):
+        with pytest.raises(FormsimError, match="network_seeds"):
+            formsim.simulate_batch(sc, x0, v0, network_seeds=bad)
+
+
+def test_sweep_samples_share_network_draws_across_grid_points():
+    """Sample s draws the same losses and noise at every grid point (common random
+    numbers) and other samples other ones (studies/sweep/table.py)."""
+    from formsim.studies.sweep.table import _network_seeds
+
+    sc = formsim.load_scenario("paper-b", {"network.period": 0.1, "network.loss": 0.2})
+    a = _network_seeds(sc, {"seed": 3}, 0, 4)
+    b = _network_seeds(sc, {"seed": 3}, 2, 4)
+    assert a[2:] == b and len(set(a)) == 4
+    assert _network_seeds(formsim.load_scenario("paper-b"), {"seed": 3}, 0, 4) is None

@@ -18,7 +18,7 @@ from .integrate.driver import output_grid
 from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
-from .model.network import network_active, network_plan
+from .model.network import check_network_work, network_active, network_plan
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
@@ -203,6 +203,7 @@ def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
     from .backends.network import net_state
 
     plan = network_plan(scenario)
+    check_network_work(plan, scenario, t_eval.size)
     n, d = scenario.n, scenario.dim
     tc = scenario.time
     return plan, net_state(plan, float(t_eval[0]), y0, n, d, int(tc.max_steps), t_eval.size)

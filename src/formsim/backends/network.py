@@ -89,13 +89,20 @@ class NetState(NamedTuple):
     rec_dly: np.ndarray
 
 
-def history_capacity(plan, max_steps: int) -> int:
+#: Most floats the delay history ring holds (``steps x 5 x 2 n d``), 256 MiB.
+HISTORY_FLOATS = 1 << 25
+
+
+def history_capacity(plan, max_steps: int, m: int) -> int:
     """Steps the delay ring holds: :data:`HISTORY_MIN`, or 64 per ratio of the longest
-    to the shortest delay when that is more (bounded by ``max_steps``)."""
+    to the shortest delay when that is more, bounded by ``max_steps`` and by
+    :data:`HISTORY_FLOATS` (a run that needs more fails, saying so)."""
     if plan.mode != 1:
         return 1
     ratio = float(plan.lags.max() / plan.lags.min())
-    return int(min(max(HISTORY_MIN, 64 * int(np.ceil(ratio)) + 64), max(max_steps, 1) + 1))
+    want = max(HISTORY_MIN, 64 * min(int(np.ceil(ratio)), 1 << 40) + 64)
+    cap = max(HISTORY_MIN, HISTORY_FLOATS // (5 * m))
+    return int(min(want, cap, max(max_steps, 1) + 1))
 
 
 def net_state(
@@ -107,7 +114,7 @@ def net_state(
     """
     m = y0.size
     nd = n * d
-    C = history_capacity(plan, max_steps)
+    C = history_capacity(plan, max_steps, m)
     L = plan.lags.size if plan.mode == 1 else 0
     pos = plan.lags[plan.lags > 0]
     held = np.empty((n, n, 2 * d))

@@ -40,6 +40,7 @@ __all__ = [
     "network_active",
     "MAX_DRAWS",
     "DISCONTINUITY_ORDER",
+    "check_network_work",
 ]
 
 #: Most random numbers (and held-packet slots) one run may draw: ``n (n - 1) P (2 d + 1)``
@@ -222,38 +223,38 @@ def _snap(values: np.ndarray, reps: np.ndarray, tol: float) -> np.ndarray:
     return np.ascontiguousarray(reps[np.maximum(idx, 0)])
 
 
-def _multiples(step: float, t_final: float) -> np.ndarray:
-    """``k * step`` for ``k = 1, 2, ...`` up to ``t_final``."""
+def _multiples(step: float, t_final: float, key: str) -> np.ndarray:
+    """``k * step`` for ``k = 1, 2, ...`` up to ``t_final`` (``key`` sets ``step``)."""
     count = int(math.floor(t_final / step))
     if count > MAX_BREAKPOINTS:
-        raise _too_many(count)
+        raise _too_many(count, key)
     k = np.arange(1, count + 2, dtype=float)
     times = k * step
     return times[times <= t_final]
 
 
-def _too_many(count: int):
+def _too_many(count: int, key: str):
     from ..errors import ScenarioError
 
     return ScenarioError(
-        "network",
-        f"the run would step onto {count:,} breakpoints (broadcasts, arrivals or delay "
-        f"multiples), more than {MAX_BREAKPOINTS:,}; use a longer network.period, "
-        "network.delay or actuator.period, or a shorter time.t_final",
+        key,
+        f"the run would step onto {count:,} breakpoints (broadcasts, arrivals, delay "
+        f"multiples or hold instants), more than {MAX_BREAKPOINTS:,}; use a longer {key} "
+        "or a shorter time.t_final",
     )
 
 
 def _propagated(lags: np.ndarray, t_final: float) -> np.ndarray:
     """The delay discontinuities (§11.1): every ``k τ_m``, and the sums ``Σ_m k_m τ_m``
     up to :data:`DISCONTINUITY_ORDER` (for one delay these are its multiples)."""
-    parts = [_multiples(tau, t_final) for tau in lags]
+    parts = [_multiples(tau, t_final, "network.delay") for tau in lags]
     if lags.size > 1:
         level = np.zeros(1)
         for _ in range(DISCONTINUITY_ORDER):
             level = np.unique((level[:, None] + lags[None, :]).ravel())
             level = level[level <= t_final]
             if level.size > MAX_BREAKPOINTS:
-                raise _too_many(level.size)
+                raise _too_many(level.size, "network.delay")
             parts.append(level)
     return np.unique(np.concatenate(parts)) if parts else np.zeros(0)
 
@@ -341,7 +342,7 @@ def network_plan(scenario) -> NetworkPlan:
         act_noise = np.empty((Pu, n, d))
         for i in range(n):
             act_noise[:, i, :] = sigma_u * _stream(net.seed, _ACTUATOR, i).standard_normal((Pu, d))
-        parts.append(_multiples(act_period, t_final))
+        parts.append(_multiples(act_period, t_final, "actuator.period"))
     # Times that differ by rounding only (k T_s + τ against k' T_s) are one breakpoint:
     # a step between them would be below every step floor. Each is snapped to the first of
     # its cluster, and so are the broadcasts and arrivals, so the loop meets them exactly.
@@ -353,7 +354,7 @@ def network_plan(scenario) -> NetworkPlan:
     act_t = _snap(np.arange(act_noise.shape[0], dtype=float) * act_period, bp, tol)
     bp = bp[(bp > 0) & (bp <= t_final)]
     if bp.size > MAX_BREAKPOINTS:
-        raise _too_many(bp.size)
+        raise _too_many(bp.size, "network.period" if mode == 2 else "network.delay")
     return NetworkPlan(
         mode,
         tau,
@@ -372,6 +373,54 @@ def network_plan(scenario) -> NetworkPlan:
         int(net.seed),
         act_t,
     )
+
+
+#: Most floats a run's delayed-state record may hold (``samples x lags x 2 n d``), 512 MiB.
+MAX_RECORD = 1 << 26
+
+
+def check_network_work(plan: NetworkPlan, scenario, samples: int) -> None:
+    """Refuse a network that no run could finish or hold (before it starts).
+
+    Continuous links step at most the smallest delay, so a run needs at least
+    ``t_final / τ_min`` steps; sampled links and actuator periods at least one step per
+    breakpoint; the delayed states are recorded at every output sample for each distinct
+    delay.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key to change and the limit it meets.
+    """
+    from ..errors import ScenarioError
+
+    tc = scenario.time
+    max_steps = int(tc.max_steps)
+    if plan.mode == 1:
+        need = float(tc.t_final) / float(plan.lags.min())
+        if need > max_steps:
+            raise ScenarioError(
+                "network.delay",
+                f"the smallest delay, {plan.lags.min():g} s, caps every step, so the run "
+                f"needs at least {need:,.0f} steps, more than time.max_steps = "
+                f"{max_steps:,}; use a longer delay (or 0: no delay) or raise time.max_steps",
+            )
+        record = samples * plan.lags.size * 2 * scenario.n * scenario.dim
+        if record > MAX_RECORD:
+            raise ScenarioError(
+                "network.delay",
+                f"{plan.lags.size:,} distinct delays recorded at {samples:,} samples need "
+                f"{record:,} floats, more than {MAX_RECORD:,}; use fewer distinct delays "
+                "or a larger time.dt",
+            )
+    if plan.breakpoints.size > max_steps:
+        key = "network.period" if plan.mode == 2 else "actuator.period"
+        raise ScenarioError(
+            key,
+            f"the run must step onto {plan.breakpoints.size:,} broadcasts, arrivals or "
+            f"hold instants, more than time.max_steps = {max_steps:,}; use a longer "
+            f"{key} or raise time.max_steps",
+        )
 
 
 def held_at(plan: NetworkPlan, sent: np.ndarray, y0: np.ndarray, t: float, n: int, d: int):
