@@ -63,6 +63,19 @@ machine with a ``numba:compile`` listener: a first ``simulate(paper-b)`` compile
 16 s before this session added the rivals, filters, series and continuous-time minima);
 a warm cache loads in well under a second.
 
+The network (docs/equations.md §11)
+-----------------------------------
+:func:`_run` takes a :class:`~formsim.backends.network.NetState` ``q`` (None for an ideal
+run: every use sits under ``if q is not None``, pruned at compile time, so an ideal run
+is the code and the bits it was). With a network, :func:`_fun` evaluates
+:func:`_net_fun`: the delayed states from the history ring (continuous links), then each
+agent's own row of the law on its view (:func:`_view`, :func:`_law_range`; the CBF filter
+on the whole view, :func:`_net_law`), saturation, and the actuator's disturbance. The
+loop caps steps at the smallest delay (a stage never reads ahead of the accepted
+history), lands on every breakpoint of the plan (:func:`_land`), keeps each accepted
+step's dense output in the ring, and at a breakpoint records broadcasts, delivers
+arrivals and evaluates ``f`` afresh (:func:`formsim.backends.network.net_breakpoint`).
+
 numba's cache
 -------------
 Every kernel is cached (``cache=True``). numba checks a cached function against its own
@@ -930,7 +943,7 @@ def _net_law(t, y, p, q, ws, out, cbf_on):
     Without the CBF filter ``u_i`` needs agent ``i``'s row of the law only
     (:func:`_law_range`), then the saturation post-pass (per agent). With it (``cbf_on``
     not None, pruned at compile time), agent ``i`` solves the filter's QP over the whole
-    view and keeps its own row (the choice docs/scenarios.md states).
+    view and keeps its own row (the choice docs/equations.md §11 states).
     """
     n, d = p.n, p.d
     nd = n * d

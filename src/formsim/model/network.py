@@ -18,7 +18,7 @@ included, on the state it knows (its own exactly, agent ``j``'s as ``x̂_ij, v̂
 applies its own input. For every law whose ``u_i`` depends on ``x_i, v_i`` and on the
 others' states only through pair terms (the paper's eq. 16, linear consensus,
 Olfati-Saber), this is the formula of §11 word for word. For the centralised CBF filter
-it is the choice §11 leaves open (docs/scenarios.md): each agent solves the filter's QP
+it is the choice §11 leaves open (docs/equations.md §11): each agent solves the filter's QP
 on its own view and keeps its own row, so that with exact knowledge every agent applies
 the centralised filter's input.
 """
