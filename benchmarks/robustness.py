@@ -103,7 +103,9 @@ def collect(out: Path, scenarios, protocols) -> dict:
                 for value in values:
                     sel = np.isclose(col, value)
                     n, k = int(sel.sum()), int(ok[sel].sum())
+                    safe = int((status[sel] == "ok").sum())
                     lo, hi = wilson(k, n)
+                    finite = fe[sel][np.isfinite(fe[sel])]
                     rows.append(
                         {
                             "value": float(value),
@@ -113,6 +115,12 @@ def collect(out: Path, scenarios, protocols) -> dict:
                             "diverged": int((status[sel] == "diverged").sum()),
                             "rate": k / n,
                             "wilson95": [lo, hi],
+                            "safe": safe,
+                            "safe_rate": safe / n,
+                            "safe_wilson95": list(wilson(safe, n)),
+                            "formation_error_median": float(np.median(finite))
+                            if finite.size
+                            else None,
                         }
                     )
                 data.setdefault(scenario, {}).setdefault(axis, {})[protocol] = rows
@@ -138,46 +146,59 @@ def half_delay(rows: list) -> str:
 
 
 def figure(data: dict, scenario: str, path: Path) -> None:
-    """Heatmaps of the success rate: protocols by axis value, one panel per axis."""
+    """Heatmaps, protocols by axis value, one column per axis: the success rate (top) and
+    the rate of runs without collision or divergence (bottom), with Wilson intervals."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     axes_data = data[scenario]
-    fig, axs = plt.subplots(1, len(axes_data), figsize=(4.2 * len(axes_data), 3.6), squeeze=False)
-    for ax, (axis, by_proto) in zip(axs[0], axes_data.items(), strict=True):
-        protos = [p for p in PROTOCOLS if p in by_proto]
-        values = [r["value"] for r in by_proto[protos[0]]]
-        grid = np.array([[r["rate"] for r in by_proto[p]] for p in protos])
-        im = ax.imshow(grid, vmin=0, vmax=1, cmap="cividis", aspect="auto")
-        for i, p in enumerate(protos):
-            for j, r in enumerate(by_proto[p]):
-                lo, hi = r["wilson95"]
-                color = "black" if r["rate"] > 0.55 else "white"
-                ax.text(
-                    j,
-                    i,
-                    f"{r['rate']:.0%}\n[{lo:.0%},{hi:.0%}]",
-                    ha="center",
-                    va="center",
-                    fontsize=7,
-                    color=color,
-                )
-        ax.set_xticks(range(len(values)), [f"{v:g}" for v in values])
-        ax.set_yticks(range(len(protos)), protos)
-        ax.set_xlabel(UNITS[axis])
-        ax.set_title(
-            f"{axis}" + (" (sampled, T_s = 0.05 s)" if axis != "delay" else " (continuous links)"),
-            fontsize=9,
-        )
-    fig.colorbar(im, ax=axs[0].tolist(), label="success rate", shrink=0.9)
-    fig.suptitle(f"{scenario}: success rate with Wilson 95% intervals", fontsize=10)
-    fig.savefig(path, dpi=130, bbox_inches="tight")
+    widths = [len(next(iter(by.values()))) for by in axes_data.values()]
+    fig, axs = plt.subplots(
+        2,
+        len(widths),
+        figsize=(1.15 * sum(widths) + 2.5, 6.6),
+        squeeze=False,
+        gridspec_kw={"width_ratios": widths},
+        layout="constrained",
+    )
+    measures = (("rate", "wilson95", "success"), ("safe_rate", "safe_wilson95", "no collision"))
+    for row, (rate, ci, label) in enumerate(measures):
+        for col, (axis, by_proto) in enumerate(axes_data.items()):
+            im = _panel(axs[row, col], axis, by_proto, rate, ci, label, col == 0)
+    fig.colorbar(im, ax=axs.ravel().tolist(), label="rate", shrink=0.8)
+    fig.suptitle(
+        f"{scenario}: rates over the seeded starts of each cell, Wilson 95% intervals",
+        fontsize=10,
+    )
+    fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
+def _panel(ax, axis: str, by_proto: dict, rate: str, ci: str, label: str, names: bool):
+    protos = [p for p in PROTOCOLS if p in by_proto]
+    values = [r["value"] for r in by_proto[protos[0]]]
+    grid = np.array([[r[rate] for r in by_proto[p]] for p in protos])
+    im = ax.imshow(grid, vmin=0, vmax=1, cmap="cividis", aspect="auto")
+    for i, p in enumerate(protos):
+        for j, r in enumerate(by_proto[p]):
+            lo, hi = r[ci]
+            color = "black" if r[rate] > 0.55 else "white"
+            text = f"{r[rate]:.0%}\n{100 * lo:.0f}-{100 * hi:.0f}"
+            ax.text(j, i, text, ha="center", va="center", fontsize=7, color=color)
+    ax.set_xticks(range(len(values)), [f"{v:g}" for v in values])
+    ax.set_yticks(range(len(protos)), protos if names else [])
+    ax.set_xlabel(UNITS[axis])
+    kind = "continuous links" if axis == "delay" else "sampled, T_s = 0.05 s"
+    ax.set_title(f"{label}: {axis}\n({kind})", fontsize=9)
+    return im
+
+
 def markdown(data: dict, samples: int, walls: dict) -> str:
+    """The tables of docs/robustness.md: per scenario and axis, the success rate with its
+    Wilson interval, then the rate without collision or divergence and the median final
+    formation error; the delay at which success falls below 50%."""
     lines = []
     for scenario, axes_data in data.items():
         lines.append(f"### {scenario}\n")
@@ -185,17 +206,25 @@ def markdown(data: dict, samples: int, walls: dict) -> str:
         for axis, by_proto in axes_data.items():
             protos = [p for p in PROTOCOLS if p in by_proto]
             values = [r["value"] for r in by_proto[protos[0]]]
-            lines.append(f"{axis} ({UNITS[axis]}):\n")
-            lines.append("| protocol | " + " | ".join(f"{v:g}" for v in values) + " |")
-            lines.append("|---|" + "---|" * len(values))
+            head = "| protocol | " + " | ".join(f"{v:g}" for v in values) + " |"
+            rule = "|---|" + "---|" * len(values)
+            lines += [f"{axis}, {UNITS[axis]}: success, Wilson 95% interval\n", head, rule]
             for p in protos:
                 cells = []
                 for r in by_proto[p]:
                     lo, hi = r["wilson95"]
-                    extra = f", {r['collision']} coll." if r["collision"] else ""
-                    cells.append(
-                        f"{r['success']}/{r['runs']} = {r['rate']:.0%} [{lo:.0%}, {hi:.0%}]{extra}"
-                    )
+                    cells.append(f"{r['rate']:.0%} [{lo:.0%}, {hi:.0%}]")
+                lines.append(f"| {p} | " + " | ".join(cells) + " |")
+            lines += [
+                "",
+                f"{axis}: no collision or divergence / median final formation error (m)\n",
+            ]
+            lines += [head, rule]
+            for p in protos:
+                cells = []
+                for r in by_proto[p]:
+                    fe = r["formation_error_median"]
+                    cells.append(f"{r['safe_rate']:.0%} / {'-' if fe is None else f'{fe:.2g}'}")
                 lines.append(f"| {p} | " + " | ".join(cells) + " |")
             lines.append("")
         lines.append("Delay at which success falls below 50%:\n")

@@ -18,11 +18,7 @@ from formsim.protocols.build import build_protocol
 
 def with_network(sc, **kw):
     """``sc`` with ``[network]`` set to ``kw``."""
-    net = Network(**kw)
-    if "network" in {f.name for f in dataclasses.fields(sc)}:
-        return dataclasses.replace(sc, network=net)
-    object.__setattr__(sc, "network", net)  # before the schema lands
-    return sc
+    return dataclasses.replace(sc, network=Network(**kw))
 
 
 def _state(sc):

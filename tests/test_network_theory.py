@@ -56,25 +56,14 @@ RING = np.roll(np.eye(N), -1, axis=1)
 
 
 def with_network(sc, **kw):
-    """``sc`` with ``[network]`` set (``Scenario.network`` may not be in the schema yet)."""
-    net = Network(**kw)
-    if "network" in {f.name for f in dataclasses.fields(sc)}:
-        return dataclasses.replace(sc, network=net)
-    object.__setattr__(sc, "network", net)  # before the schema lands
-    return sc
+    """``sc`` with ``[network]`` set to ``kw``."""
+    return dataclasses.replace(sc, network=Network(**kw))
 
 
 def with_actuator_noise(sc, noise: float, period: float):
-    """``sc`` with ``[actuator] noise, period`` (the fields may not be in the schema yet)."""
-    act = sc.actuator
-    if "noise" in {f.name for f in dataclasses.fields(act)}:
-        act = dataclasses.replace(act, noise=noise, period=period)
-        return dataclasses.replace(sc, actuator=act)
-    act = dataclasses.replace(act)  # a copy: the attributes go on it only
-    object.__setattr__(act, "noise", noise)
-    object.__setattr__(act, "period", period)
-    object.__setattr__(sc, "actuator", act)
-    return sc
+    """``sc`` with ``[actuator] noise, period``."""
+    act = dataclasses.replace(sc.actuator, noise=noise, period=period)
+    return dataclasses.replace(sc, actuator=act)
 
 
 def scenario(k_p, k_v, t_final, dt, method="dopri5", tol=1e-10, v0=V0, collision=0.0):
