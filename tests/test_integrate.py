@@ -295,7 +295,7 @@ def test_outcomes_table():
     assert len({o.template for o in Outcome}) == len(Outcome)  # no aliased members
     assert {o.status: o.result_status for o in Outcome} == RESULT_STATUS
     fields = dict(t=0.5, t0=0.25, t1=0.75, agent=1, obstacle=2, i=3, j=4, radius=1.5)
-    fields.update(distance=2.5, min_step=1e-15, max_steps=9, reason="why")
+    fields.update(distance=2.5, min_step=1e-15, max_steps=9, reason="why", capacity=4096)
     for o in Outcome:
         assert "{" not in o.message(**fields)
     assert Outcome.MAX_STEPS.message(max_steps=9, t=0.5) == "gave up after 9 steps at t=0.5 s"
