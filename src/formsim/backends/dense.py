@@ -879,7 +879,7 @@ def _rhs_ws_par(t, y, p, ws, out, nchunks):
 # ----------------------------------------------------------------------------------
 
 
-@njit(**_HOT)
+@njit(inline="always", **_JIT)
 def _hist_eval(q, tq, out):
     """``y(tq)`` from the run's history (§11.1): the initial state at or before the start,
     else the dense output of the kept step that covers ``tq`` (``q.hist_meta[3]`` is the
@@ -896,7 +896,7 @@ def _hist_eval(q, tq, out):
     _dense(tq, q.hist_meta[3], q.hist_t[e], q.hist_h[e], Y[0], Y[1], Y[2], Y[3], Y[1:5], out)
 
 
-@njit(**_HOT)
+@njit(inline="always", **_JIT)
 def _view(i, y, q, n, d):
     """Agent ``i``'s view of the state into ``q.seen``: its own ``x_i, v_i`` from ``y``,
     agent ``j``'s as ``x̂_ij, v̂_ij`` (§11): the held packet (sampled links), the delayed
@@ -921,7 +921,7 @@ def _view(i, y, q, n, d):
                 v[nd + j * d + c] = y[nd + j * d + c]
 
 
-@njit(**_HOT)
+@njit(inline="always", **_JIT)
 def _law_range(t, y, p, ws, out, i0, i1, rival_on):
     """As :func:`_law_serial`, for agents ``i0 <= i < i1`` only (their rows of ``out``
     and of the term slots); the others' states are read from ``y``."""
@@ -936,7 +936,7 @@ def _law_range(t, y, p, ws, out, i0, i1, rival_on):
         _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p)
 
 
-@njit(**_HOT)
+@njit(inline="always", **_JIT)
 def _net_law(t, y, p, q, ws, out, cbf_on):
     """Each agent's input on its own view (§11), filters included, into ``out``.
 
@@ -978,7 +978,7 @@ def _net_apply(t, y, p, q, ws, out):
                 out[nd + i * d + c] += q.act_noise[a, i, c]
 
 
-@njit(**_HOT)
+@njit(inline="always", **_JIT)
 def _net_fun(t, y, p, q, ws, out):
     """The closed loop of §11 at ``(t, y)``: the delayed states from the history first
     (continuous links), then :func:`_net_apply`."""

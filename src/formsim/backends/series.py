@@ -58,8 +58,8 @@ from .dense import (
     params_from_scenario,
 )
 from .dense import _rhs_ws as _rhs
-from .filters import CBF_COUNT_LAST, SAT_NONE
-from .network import P_SEND, net_breakpoint
+from .filters import CBF_COUNT_LAST, SAT_NONE, saturate_block
+from .network import P_ACT, P_SEND, net_breakpoint
 from .qp import CBF_OK
 
 __all__ = ["supported", "term_names", "series_compiled", "batch_series", "network_inputs"]
@@ -580,7 +580,16 @@ def _network_samples(t, Y, p, q, ws, out, terms, unom, uapp):
                 for j in range(1, terms.shape[0]):
                     un = un + terms[j, k, i, c]
                 unom[k, i, c] = un
-        _net_apply(t[k], y, p, q, ws, out)
+        if p.cbf or q.mode == 0:  # the filter on each view (or the ideal law): again
+            _net_apply(t[k], y, p, q, ws, out)
+        else:  # out holds each agent's law on its view: the post-passes only
+            if p.sat_mode != SAT_NONE:
+                saturate_block(out, n, d, p.u_max, p.sat_mode)
+            if q.act_noise.shape[0] > 0:
+                a = q.ptr[P_ACT]
+                for i in range(n):
+                    for c in range(d):
+                        out[nd + i * d + c] += q.act_noise[a, i, c]
         for i in range(n):
             for c in range(d):
                 uapp[k, i, c] = out[nd + i * d + c]
@@ -623,18 +632,9 @@ def network_inputs(scenario, t, x, v, q, params=None):
     terms = np.empty((len(names), T, n, d))
     unom = np.empty((T, n, d))
     uapp = np.empty((T, n, d))
-    ws = _workspace(p)
-    _network_samples(
-        np.ascontiguousarray(t, dtype=np.float64),
-        Y,
-        p,
-        replay,
-        ws,
-        np.empty(Y.shape[1]),
-        terms,
-        unom,
-        uapp,
-    )
+    ws, out = _workspace(p), np.empty(Y.shape[1])
+    tt = np.ascontiguousarray(t, dtype=np.float64)
+    _network_samples(tt, Y, p, replay, ws, out, terms, unom, uapp)
     return dict(zip(names, terms, strict=True)), unom, uapp
 
 
