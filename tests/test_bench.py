@@ -93,7 +93,10 @@ def test_quick_cases_measure_what_users_call(quick):
 
 
 def test_run_child_reports_the_peak_memory_of_that_child_alone():
-    big = run_child([sys.executable, "-c", "b = b'x' * (300 * 2**20)"])
+    # the child holds its peak a while: the parent reads VmHWM every 20 ms while it runs
+    big = run_child(
+        [sys.executable, "-c", "import time; b = b'x' * (300 * 2**20); time.sleep(0.3)"]
+    )
     small = run_child([sys.executable, "-c", "pass"])
     assert big["rc"] == 0 and small["rc"] == 0 and not big["timed_out"]
     assert big["peak_rss_mb"] >= 300

@@ -31,9 +31,8 @@ from .options import EXIT_EVENT, echo
 )
 @click.option(
     "--cases",
-    default="paper_b,pairs,batch,rivals,swarm,cold_start",
-    show_default=True,
-    help="Comma-separated cases to run.",
+    default=None,
+    help="Comma-separated cases to run (default: every case of formsim.benchmarks.suite).",
 )
 def bench(quick, json_path, cases):
     """Time simulate() end to end and the compiled kernels, against the targets."""
@@ -41,7 +40,7 @@ def bench(quick, json_path, cases):
 
     from ..benchmarks.suite import CASES, run_all
 
-    names = [c.strip() for c in cases.split(",") if c.strip()]
+    names = list(CASES) if cases is None else [c.strip() for c in cases.split(",") if c.strip()]
     for c in names:
         if c not in CASES:
             raise FormsimError("--cases", f"unknown case {c!r}; choose from {', '.join(CASES)}")
