@@ -373,7 +373,7 @@ def _samples(lo, hi, t, Y, p, ws, out, mean, terms, unom, uapp, scal, clear, ins
         _sample(t[k], Y[k], p, ws, out, mean, terms, kt, unom, uapp, kt, scal, clear, inside, k)
 
 
-@njit(**_JIT)
+@njit(nogil=True, **_JIT)
 def _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside):
     """Every sample of one run, in one thread."""
     ws = _workspace(p)
@@ -546,7 +546,7 @@ from ._cache import stamp  # noqa: E402
 # ----------------------------------------------------------------------------------
 
 
-@njit(**_HOT)
+@njit(nogil=True, **_HOT)
 def _network_samples(t, Y, p, q, ws, out, terms, unom, uapp):
     """Each sample's inputs as the run applied them, from the known states.
 
