@@ -358,3 +358,13 @@ def test_sparse_result_holds_the_terms(scaled_run):
     want = np.linalg.norm(r.x[-1][:, None] - centers, axis=-1).min(axis=0) - radius
     _close(clear[0], want)
     assert "over the graph's edges" in r.metrics["claims"]["C1"]["note"]
+
+
+@pytest.mark.parametrize("side", [1e-300, 1e300])
+def test_a_sparse_shape_side_out_of_range_is_refused_by_key(tmp_path, side):
+    """As for a dense formation: points a side apart must stay distinct and finite."""
+    text = small_text().replace(
+        "template = { grid = 2.0, jitter = 0.1, seed = 2 }", f'shape = "grid"\nside = {side}'
+    )
+    with pytest.raises(ScenarioError, match=r"^gen\.toml: formation\.side \(1e[-+]300\) must lie"):
+        load_text(tmp_path, text)

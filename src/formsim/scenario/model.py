@@ -772,8 +772,10 @@ def _template_generator(spec: dict, n: int, dim: int) -> np.ndarray:
     return grid_points(spec, n, dim, rng, where)
 
 
-def _template_points(f: dict, n: int, dim: int) -> np.ndarray:
-    """The template ``(n, d)`` of a sparse scenario: rows, a generator, or a named shape."""
+def _template_points(f: dict, n: int, dim: int, *, bound: bool = True) -> np.ndarray:
+    """The template ``(n, d)`` of ``[formation]``: rows, a generator, or a named shape
+    (its ``side`` within [1e-100, 1e100] m). ``bound``: rows within the coordinate bound
+    (:func:`bounded`; a dense formation checks its points itself)."""
     if isinstance(f.get("template"), dict):
         return _template_generator(f["template"], n, dim)
     if "template" in f:
@@ -784,10 +786,14 @@ def _template_points(f: dict, n: int, dim: int) -> np.ndarray:
                 f"must have shape {n} x {dim} "
                 f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}",
             )
-        bounded("formation.template", p)
+        if bound:
+            bounded("formation.template", p)
         return p
     shape = _string(f, "shape", "formation", choices=SHAPES)
     side = _number(f, "side", "formation", 1.0, positive=True)
+    if not 1e-100 <= side <= 1e100:
+        # Points a side apart must stay distinct (and their squared distances finite).
+        raise ScenarioError("formation.side", f"({side:g}) must lie in [1e-100, 1e100] m")
     columns = _integer(f, "columns", "formation", minimum=1) if "columns" in f else None
     angle = _number(f, "angle", "formation", 90.0, positive=True)
     pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
@@ -818,33 +824,10 @@ def _formation_from_dict(f: dict, n: int, dim: int) -> Formation:
                 f"must be {n} x {n} for {n} agents, got {h.shape[0]} x {h.shape[1]}",
             )
         return Formation(h, dim)
-    if isinstance(f.get("template"), dict):
-        return Formation.from_points(_template_generator(f["template"], n, dim))
-    if "template" in f:
-        p = real_array("formation.template", f["template"], ndim=2)
-        if p.shape != (n, dim):
-            raise ScenarioError(
-                "formation.template",
-                f"must have shape {n} x {dim} "
-                f"({n} agents in {dim}-D), got {p.shape[0]} x {p.shape[1]}",
-            )
-        return Formation.from_points(p)
-    shape = _string(f, "shape", "formation", choices=SHAPES)
-    side = _number(f, "side", "formation", 1.0, positive=True)
-    if not 1e-100 <= side <= 1e100:
-        # Points a side apart must stay distinct (and their squared distances finite).
-        raise ScenarioError("formation.side", f"({side:g}) must lie in [1e-100, 1e100] m")
-    columns = _integer(f, "columns", "formation", minimum=1) if "columns" in f else None
-    angle = _number(f, "angle", "formation", 90.0, positive=True)
-    pts = shape_points(shape, n, side=side, columns=columns, angle=angle)
-    if pts.shape[1] > dim:
-        raise ScenarioError(
-            "formation.shape",
-            f"a {shape} needs {pts.shape[1]}-D agents, but agents live in {dim}-D",
-        )
-    return Formation.from_points(
-        np.pad(pts, ((0, 0), (0, dim - pts.shape[1]))), field="formation.shape"
-    )
+    points = _template_points(f, n, dim, bound=False)
+    if "shape" in f:
+        return Formation.from_points(points, field="formation.shape")
+    return Formation.from_points(points)
 
 
 def _protocol_from_dict(p: dict) -> ProtocolConfig:
