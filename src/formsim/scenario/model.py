@@ -19,6 +19,7 @@ from ..checks import bounded, describe, real_array, real_scalar
 from ..errors import FormsimError, ScenarioError
 from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
+from ..model.world import World
 from ..model.network import GilbertElliott, Network
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
@@ -166,6 +167,9 @@ class Scenario:
         Which pairs the formation law sums over (docs/equations.md §5).
     network : Network
         ``[network]`` (docs/equations.md §11); every feature off by default.
+    world : World
+        The graph over time (docs/equations.md §11.5-11.6): ``[[graph.switch]]`` or a
+        proximity graph; ``graph`` is then the graph at ``t = 0``.
     obstacles : tuple of Obstacle
     reference : Reference or None
     collision_distance : float
@@ -187,6 +191,7 @@ class Scenario:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     actuator: Actuator = field(default_factory=Actuator)
     network: Network = field(default_factory=Network)
+    world: World = field(default_factory=World)
     pairs: str = "all"
     obstacles: tuple[Obstacle, ...] = ()
     reference: Reference | None = None
