@@ -205,7 +205,17 @@ def _compiled(f, x, v, u_nom, ws=None):
     out = np.empty_like(u_nom)
     bound = qp.cbf_bound_code(f.u_max, f.mode)
     u_max = 0.0 if f.u_max is None else f.u_max
-    args = (field.centers, field.radius, f.margin, f.d_min, f.k0, f.k1, u_max, bound)
+    args = (
+        field.centers,
+        np.zeros_like(field.centers),
+        field.radius,
+        f.margin,
+        f.d_min,
+        f.k0,
+        f.k1,
+        u_max,
+        bound,
+    )
     status = qp.cbf_filter(x, v, u_nom, *args, out, *ws)
     return out, status
 
@@ -351,7 +361,18 @@ def test_cbf_filter_statuses_unsolved_and_small_work():
         np.testing.assert_array_equal(u, ref)  # NaN where numpy has NaN
     work, iwork = qp.cbf_workspace(2, 2, 1, 0.5, 2.0, "norm")
     out = np.zeros((2, 2))
-    args = (field.centers, field.radius, 0.1, 0.5, 4.0, 4.0, 2.0, qp.CBF_BOUND_NORM, out)
+    args = (
+        field.centers,
+        np.zeros_like(field.centers),
+        field.radius,
+        0.1,
+        0.5,
+        4.0,
+        4.0,
+        2.0,
+        qp.CBF_BOUND_NORM,
+        out,
+    )
     assert qp.cbf_filter(x, v, u_nom, *args, work[:-1], iwork) == qp.CBF_SMALL_WORK
     assert qp.cbf_filter(x, v, u_nom, *args, work, iwork[:-1]) == qp.CBF_SMALL_WORK
     assert (out == 0).all() and len(qp.CBF_STATUS) == 4

@@ -81,6 +81,8 @@ class Result:
     stats: dict = field(default_factory=dict)
     u_nominal: np.ndarray | None = None
     network: dict | None = None
+    world_log: object = None
+    world: dict | None = None
 
     @property
     def ok(self) -> bool:

@@ -18,7 +18,8 @@ from .integrate.driver import output_grid
 from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
-from .model.network import check_network_work, network_active, network_plan
+from .model.network import SNAP, check_network_work, network_active, network_plan
+from .model.world import GraphLog, World, graph_changes, proximity_adjacency, world_active
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
@@ -183,30 +184,153 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
 def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
     """``(plan, state)``: the run's :class:`~formsim.model.network.NetworkPlan` and
     :class:`~formsim.backends.network.NetState` (docs/equations.md §11), or None without a
-    network feature; its draws come from ``[network] seed``.
+    network or world feature; its draws come from ``[network] seed``. The changing world
+    (§11.5-11.7) rides on the same state: graph switch times and obstacle waypoints join
+    the plan's breakpoints, and the state carries the schedule and the proximity graph.
 
     Raises
     ------
     FormsimError
-        When the run would not be compiled: only the compiled engine models the network.
+        When the run would not be compiled: only the compiled engine models the network
+        and the changing world; and for a changing graph together with a network.
     """
-    if not network_active(scenario):
+    net, world = network_active(scenario), world_active(scenario)
+    if not (net or world):
         return None
     if engine != "numba":
         why = "" if backend != "auto" else f" ({compiled_supported(scenario)})"
+        what = (
+            "[network] delays, sampled links or actuator noise"
+            if net
+            else "a changing world (graph switches, a proximity graph, moving obstacles)"
+        )
         raise FormsimError(
             "backend",
-            f"a scenario with [network] delays, sampled links or actuator noise runs on the "
-            f"compiled engine only, and this one would run on {engine}{why}; use "
-            "backend='numba' (or 'auto') with a compiled protocol",
+            f"a scenario with {what} runs on the compiled engine only, and this one would "
+            f"run on {engine}{why}; use backend='numba' (or 'auto') with a compiled protocol",
         )
     from .backends.network import net_state
 
+    changes = graph_changes(scenario)
+    prox = scenario.world.proximity
+    if net and (changes or prox is not None):
+        key = "graph.kind" if prox is not None else "graph.switch"
+        raise FormsimError(
+            key,
+            "a changing graph with [network] delays or sampled links is not supported yet; "
+            "remove one of the two",
+        )
     plan = network_plan(scenario)
+    if world:
+        plan, changes = _world_breakpoints(plan, scenario, changes)
     check_network_work(plan, scenario, t_eval.size)
     n, d = scenario.n, scenario.dim
     tc = scenario.time
-    return plan, net_state(plan, float(t_eval[0]), y0, n, d, int(tc.max_steps), t_eval.size)
+    state = net_state(
+        plan,
+        float(t_eval[0]),
+        y0,
+        n,
+        d,
+        int(tc.max_steps),
+        t_eval.size,
+        switches=changes,
+        proximity=prox,
+    )
+    return plan, state
+
+
+def _world_breakpoints(plan, scenario: Scenario, changes):
+    """The plan with the graph switch times and the obstacles' waypoint times among its
+    breakpoints (§11.5, §11.7), times closer than the plan's snap tolerance merged (the
+    switches then happen at the merged time); the switches with their snapped times."""
+    t_final = float(scenario.time.t_final)
+    times = [t for t, _ in changes]
+    for o in scenario.obstacles:
+        if o.moving:
+            times += [float(tk) for tk in o.knots()[0]]
+    if not times:
+        return plan, changes
+    tol = SNAP * max(1.0, t_final)
+    bp = np.unique(np.concatenate([plan.breakpoints, np.asarray(times, dtype=float)]))
+    bp = bp[(bp > 0) & (bp <= t_final)]
+    if bp.size:
+        bp = bp[np.concatenate([[True], np.diff(bp) > tol])]
+    snapped = []
+    for t, a in changes:
+        k = int(np.searchsorted(bp, t + tol, side="right")) - 1
+        snapped.append((float(bp[k]) if k >= 0 and t - bp[k] <= tol else float(t), a))
+    return plan._replace(breakpoints=np.ascontiguousarray(bp)), snapped
+
+
+def graph_log(scenario: Scenario, q, t_end: float) -> GraphLog | None:
+    """What the run's graph did (:class:`~formsim.model.world.GraphLog`), from the
+    engine's log of changes in ``q``, up to ``t_end``; None for a fixed graph."""
+    if q is None or (q.sw_t.size == 0 and q.px.size == 0):
+        return None
+    prox = scenario.world.proximity
+    if prox is not None:
+        a = proximity_adjacency(scenario.positions, prox)
+    else:
+        a = np.array(scenario.graph.adjacency, dtype=float)
+    count = int(q.ptr[5])
+    lt, le = q.log_t[:count], q.log_e[:count]
+    times, mats, events = [0.0], [a.copy()], []
+    for e in range(count):
+        t = float(lt[e])
+        if t > t_end:
+            break
+        i, j, on = (int(v) for v in le[e])
+        if i < 0:
+            a = np.array(q.sw_adj[j], dtype=float)
+        else:
+            a = a.copy()
+            a[i, j] = a[j, i] = float(prox.weight) if on else 0.0
+            events.append((t, i, j, on))
+        if t == times[-1]:
+            mats[-1] = a
+        else:
+            times.append(t)
+            mats.append(a)
+    ev = np.array(events, dtype=float).reshape(len(events), 4)
+    return GraphLog(np.array(times), np.stack(mats), float(t_end), ev)
+
+
+def _world_series(scenario, t, x, v, log: GraphLog) -> Series:
+    """The series with the graph in force at each sample (right-continuous): the samples
+    split where the graph changes, each part on its own graph."""
+    from dataclasses import replace
+
+    from .backends.series import series_compiled
+    from .model.graph import Graph
+
+    k = np.searchsorted(log.times, t, side="right") - 1
+    parts = []
+    for g in np.unique(k):
+        idx = np.flatnonzero(k == g)
+        sc = replace(scenario, graph=Graph(log.adjacency[g], warn=False), world=World())
+        parts.append(series_compiled(sc, t[idx], x[idx], v[idx]))
+    return _concat_series(parts)
+
+
+def _concat_series(parts: list) -> Series:
+    """:class:`Series` parts in time order, joined."""
+    import dataclasses
+
+    if len(parts) == 1:
+        return parts[0]
+    fields = {}
+    for f in dataclasses.fields(parts[0]):
+        vals = [getattr(s, f.name) for s in parts]
+        if isinstance(vals[0], dict):
+            fields[f.name] = {key: np.concatenate([s[key] for s in vals]) for key in vals[0]}
+        elif vals[0] is None:
+            fields[f.name] = None
+        else:
+            fields[f.name] = np.concatenate(vals)
+    if all(s.u is s.u_nominal for s in parts):
+        fields["u"] = fields["u_nominal"]
+    return Series(**fields)
 
 
 def _network_series(scenario, ideal: Series, t, x, v, q) -> Series:
@@ -279,11 +403,14 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str, network=No
         from .backends import series as _compiled_series
 
         if _compiled_series.supported(scenario):
+            log = graph_log(scenario, network[1], float(t[-1])) if network else None
+            if log is not None:  # the graph in force at each sample (§11.5-11.6)
+                return _world_series(scenario, t, x, v, log)
             flags = np.zeros(t.shape[0], dtype=bool)
             series = _compiled_series.series_compiled(scenario, t, x, v, infeasible=flags)
             if isinstance(protocol, CBFFilter):
                 protocol.infeasible += int(flags.sum())
-            if network is not None:
+            if network is not None and network_active(scenario):
                 series = _network_series(scenario, series, t, x, v, network[1])
             return series
     return series_numpy(scenario, protocol, t, x, v, filtered)
@@ -392,12 +519,15 @@ def _package(
     if cbf:
         metrics["cbf_infeasible_evaluations"] = int(during)
         metrics["cbf_infeasible_samples"] = int(protocol.infeasible)
-    report = None
-    if network is not None:  # what the network did, up to the end of the run (or its event)
+    report = log = None
+    t_end = float(event.t) if event is not None else float(t[-1])
+    if network is not None and network_active(scenario):
+        # what the network did, up to the end of the run (or its event)
         from .metrics_network import network_report
 
-        t_end = float(event.t) if event is not None else float(t[-1])
         report = network_report(network[0], t_end, scenario.n, scenario.dim)
+    if network is not None:  # what the graph did (§11.5-11.6)
+        log = graph_log(scenario, network[1], t_end)
     stats = {
         "method": tc.method,
         "backend": engine,
@@ -422,6 +552,7 @@ def _package(
         stats,
         series.u_nominal,
         network=report,
+        world_log=log,
     )
 
 
@@ -504,11 +635,12 @@ def simulate_batch(
         runs = _seeded(runs, network_seeds)
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
-    elif scenario.protocol.base != "paper" or network_active(scenario):
+    elif scenario.protocol.base != "paper" or network_active(scenario) or world_active(scenario):
         # A rival's compiled constants depend on the run's initial state (Olfati-Saber's
         # γ-agent starts at the mean position, linear consensus aligns its offsets to it),
         # which the threaded batch, one parameter set for all runs, cannot hold; nor can
-        # it a network's state, draws and history, the run's own: run by run, on threads.
+        # it a network's state, draws and history, the run's own, nor a changing world's
+        # graph and obstacle centres (written in place): run by run, on threads.
         results = _threaded(runs, block)
     else:
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")

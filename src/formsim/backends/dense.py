@@ -150,6 +150,19 @@ from .filters import (
 from .network import H_OVERFLOW, P_ACT, P_BP, hist_find, hist_push, net_breakpoint
 from .qp import cbf_bound_code, cbf_work_size
 from .rivals import OS_CONSTANTS, _rival_block, _rival_prologue
+from .world import (
+    P_LOG,
+    P_OVER,
+    P_PEND,
+    P_SW,
+    PX_OFF2,
+    PX_ON2,
+    PX_W,
+    SNAP_T,
+    first_crossing,
+    load_adjacency,
+    obstacles_at,
+)
 
 __all__ = [
     "CompiledParams",
@@ -182,6 +195,7 @@ INTERRUPTED = 10
 EVENT_COINCIDE = 11
 # A run with delayed links (backends/network.py) needed a step its history ring had dropped.
 FAIL_HISTORY = 12
+FAIL_GRAPHLOG = 13
 _OUTCOMES = {
     OK: (Outcome.OK, ()),
     EVENT_OBSTACLE: (Outcome.EVENT_OBSTACLE, ()),
@@ -195,12 +209,13 @@ _OUTCOMES = {
     FAIL_STALLED: (Outcome.STEP_STALLED, ("t0", "t1", "min_step")),
     FAIL_INIT: (Outcome.INITIAL_NONFINITE, ("t",)),
     FAIL_HISTORY: (Outcome.HISTORY_OVERFLOW, ("t", "capacity")),
+    FAIL_GRAPHLOG: (Outcome.GRAPH_LOG_FULL, ("t", "capacity")),
 }
 #: Status code -> :attr:`Solution.status` (``"ok"``, ``"event"``, ``"failed"``).
 STATUS_NAMES = {code: outcome.status for code, (outcome, _) in _OUTCOMES.items()}
 # Failures at a finite state the loop leaves in ``evy`` (time in info_f[F_EVT]), for
 # ClosedLoop.stiffest: the driver's Solution.failure.
-_AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED, FAIL_HISTORY)
+_AT_STATE = (FAIL_UNDERFLOW, FAIL_MAXSTEPS, FAIL_STALLED, FAIL_HISTORY, FAIL_GRAPHLOG)
 
 # slots of the integer / float info vectors filled by the core
 I_NOUT, I_STATUS, I_NFEV, I_NSTEPS, I_NREJ, I_EVA, I_EVB, I_BAD, I_CHORD, I_NF, I_SCAN = range(11)
@@ -226,6 +241,7 @@ _DP_EXPONENT = -1.0 / (DormandPrince.error_order + 1)
 _DP_INIT_EXPONENT = 1.0 / (DormandPrince.order + 1)
 _EPS4 = 4 * np.finfo(float).eps
 _LAST_STEP_SLACK = LAST_STEP_SLACK  # rk.fixed_step_end's rule, applied in _run
+_SNAP_T = SNAP_T  # link changes this close (relative to max(1, t_final)) are one event
 
 # The CBF filter's workspace slots, after those of backends/_shared.py (X, F, Fv, Fo, Vr,
 # S, U, W, Lr): Un (n, d) the law's input before the filter, its float and int64 work
@@ -355,6 +371,20 @@ class CompiledParams(NamedTuple):
     # _law_serial prune on ``is not None``): a first paper run compiles less.
     cbf_on: object
     rival_on: object
+    # moving obstacles (docs/equations.md §11.7; backends/world.py obstacles_at): knots
+    # ob_kt (m, K) s, ob_kx (m, K, d) m, their counts ob_kn (m,), the velocity past the
+    # last knot ob_tail (m, d); the current velocities ob_vel (m, d) and the centres at a
+    # step's start ob_c0 (m, d) are scratch, ``centers`` then holds the centres at the
+    # time last asked for; ob_vmax (m/s) bounds every obstacle's speed. ``moving_on``:
+    # None (every obstacle still: the code is pruned) or an empty array.
+    ob_kt: np.ndarray
+    ob_kx: np.ndarray
+    ob_kn: np.ndarray
+    ob_tail: np.ndarray
+    ob_vel: np.ndarray
+    ob_c0: np.ndarray
+    ob_vmax: float
+    moving_on: object
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -475,6 +505,40 @@ def params_from_scenario(scenario) -> CompiledParams:
         *_cbf_fields(scenario),
         np.zeros(0) if scenario.protocol.cbf else None,
         np.zeros(0) if LAW_CODES[p.base] != LAW_PAPER else None,
+        *_motion_fields(obs, d),
+    )
+
+
+def _motion_fields(obs, d: int) -> tuple:
+    """The ``# moving obstacles`` fields of :class:`CompiledParams` (§11.7), from
+    :meth:`Obstacle.knots <formsim.model.obstacles.Obstacle.knots>`."""
+    m = len(obs)
+    knots = [o.knots() for o in obs]
+    K = max([k[0].size for k in knots], default=1)
+    kt = np.zeros((m, K))
+    kx = np.zeros((m, K, d))
+    kn = np.ones(m, dtype=np.int64)
+    tail = np.zeros((m, d))
+    vmax = 0.0
+    for o, (times, pts, tl) in enumerate(knots):
+        kn[o] = times.size
+        kt[o, : times.size] = times
+        kx[o, : times.size] = pts
+        tail[o] = tl
+        speeds = [float(np.linalg.norm(tl))]
+        if times.size > 1:
+            speeds += list(np.linalg.norm(np.diff(pts, axis=0), axis=1) / np.diff(times))
+        vmax = max(vmax, *speeds)
+    moving = any(o.moving for o in obs)
+    return (
+        kt,
+        kx,
+        kn,
+        tail,
+        np.zeros((m, d)),
+        np.zeros((m, d)),
+        vmax,
+        np.zeros(0) if moving else None,
     )
 
 
@@ -770,8 +834,10 @@ def _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p):
 
 @njit(inline="always", **_JIT)
 def _prologue(t, y, X, Vr, p):
-    """Positions into ``X[k, i]``; ``v_ref(t)`` into ``Vr[0]``."""
+    """Positions into ``X[k, i]``; ``v_ref(t)`` into ``Vr[0]``; moving obstacles'
+    centres at ``t`` into ``p.centers`` (§11.7)."""
     n, d = p.n, p.d
+    _move(t, p, p.moving_on)
     for i in range(n):
         for k in range(d):
             X[k, i] = y[i * d + k]
@@ -780,6 +846,32 @@ def _prologue(t, y, X, Vr, p):
             Vr[0, k] = p.ref_velocity[0, k]
         else:
             Vr[0, k] = _interp(t, p.ref_times, p.ref_velocity, k)
+
+
+@njit(**_HOT)
+def _move(t, p, moving_on):
+    """Moving obstacles to time ``t``: ``p.centers`` and ``p.ob_vel`` (§11.7); compiled to
+    nothing when every obstacle is still (``moving_on`` None, pruned)."""
+    if moving_on is not None:
+        obstacles_at(t, p.ob_kt, p.ob_kx, p.ob_kn, p.ob_tail, p.centers, p.ob_vel)
+
+
+@njit(**_HOT)
+def _gp(code, t, y, p):
+    """:func:`_g` at time ``t`` (the obstacles where they are then)."""
+    if code == 1:
+        _move(t, p, p.moving_on)
+    return _g(code, y, p.n, p.d, p.centers, p.radius, p.collision_distance)
+
+
+@njit(**_HOT)
+def _ratep(code, y, p):
+    """:func:`_rate`, with the obstacles' speed bound added for code 1 (a moving centre
+    changes the clearance by at most its speed)."""
+    r = _rate(code, y, p.n, p.d)
+    if code == 1 and p.ob_vmax > 0.0:
+        r = r + p.ob_vmax
+    return r
 
 
 @njit(**_JIT)
@@ -1372,7 +1464,7 @@ def _rate(code, y, n, d):
 @njit(inline="always", **_JIT)
 def _g_dense(code, tq, kind, t0, h, y0, y1, f0, f1, Q, tmp, p):
     _dense(tq, kind, t0, h, y0, y1, f0, f1, Q, tmp)
-    return _g(code, tmp, p.n, p.d, p.centers, p.radius, p.collision_distance)
+    return _gp(code, tq, tmp, p)
 
 
 @njit(**_HOT)
@@ -1472,7 +1564,7 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
         left -= 1
         tm = 0.5 * (a + b)
         _dense(tm, kind, t0, h, y0, y1, f0, f1, Q, ym)
-        rm = _rate(code, ym, p.n, p.d)
+        rm = _ratep(code, ym, p)
         speed = r_a  # Python's max(r_a, rm, r_b): the first of the largest
         if rm > speed:
             speed = rm
@@ -1481,7 +1573,7 @@ def _scan(code, ta, ga, ra, tb, gb, rb, kind, t0, h, y0, y1, f0, f1, Q, ym, p, b
         speed = 1.5 * speed
         if fa + fb > speed * (b - a):
             continue
-        gm = _g(code, ym, p.n, p.d, p.centers, p.radius, p.collision_distance)
+        gm = _gp(code, tm, ym, p)
         if gm <= 0.0:
             br[0], br[1], br[2], br[3] = a, fa, tm, gm
             return True, left, False
@@ -1508,17 +1600,17 @@ def _locate(code, t0, t1, y1, g0, kind, y0, f0, f1, Q, tmp, ym, p, ycand, br, st
     nb = np.int64(_SCAN_BUDGET)  # midpoints left (int64: _scan is compiled once, not twice)
     capped = False
     ta, ga = t0, g0
-    ra = _rate(code, y0, p.n, p.d)  # dense(t0) is y0 (theta = 0; accepted steps are finite)
+    ra = _ratep(code, y0, p)  # dense(t0) is y0 (theta = 0; accepted steps are finite)
     for q in range(4):
         if q < 3:
             tb = t0 + _PROBES[q] * h
             _dense(tb, kind, t0, h, y0, y1, f0, f1, Q, tmp)
-            gb = _g(code, tmp, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            gb = _gp(code, tb, tmp, p)
         else:
             tb = t1
-            gb = _g(code, y1, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            gb = _gp(code, t1, y1, p)
             _dense(tb, kind, t0, h, y0, y1, f0, f1, Q, tmp)
-        rb = _rate(code, tmp, p.n, p.d)
+        rb = _ratep(code, tmp, p)
         found = gb <= 0.0
         if found:
             br[0], br[1], br[2], br[3] = ta, ga, tb, gb
@@ -1579,13 +1671,175 @@ def _motion(kind, h, y0, ystep, f0, f1, Q, p, tau):
 
 
 @njit(**_HOT)
-def _screen(code, g1, y1, p, tau, top, margin):
+def _prox_scan(q, p, kind, h, y0, ystep, f0, f1, Q, tol_u):
+    """The first link change of a proximity graph in the accepted step ``[t0, t0 + h]``
+    (§11.6), as ``u`` in ``(0, 1]`` (-1: none); the pairs that change there (within
+    ``tol_u``) go to ``q.px_pend``.
+
+    Pair ``(i, j)``, ``i < j``: ``Δ(u) = x_i - x_j`` is a polynomial of the interpolant,
+    and ``|Δ(u)|`` stays within ``|Δ(1)| ± Σ_c |A_c,i - A_c,j|``; a pair whose watched
+    level (``range`` when off, ``range + hysteresis`` when on) lies outside that band
+    cannot change. The others' first crossing of ``|Δ(u)|² - level²`` in the direction
+    that changes the link is exact (:func:`formsim.backends.world.first_crossing`).
+    """
+    n, d = p.n, p.d
+    nd = n * d
+    qd = 4 if kind == _QUARTIC else 3
+    A = q.px_A
+    for c in range(qd):
+        for j in range(nd):
+            A[c, j] = _position_coeff(kind, c, j, h, Q, y0, ystep, f0, f1)
+    P = q.px_P
+    deg = 2 * qd
+    best = -1.0
+    npend = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            on = q.px_on[i, j]
+            lev2 = q.px[PX_OFF2] if on else q.px[PX_ON2]
+            d2 = 0.0
+            for k in range(d):
+                e = ystep[i * d + k] - ystep[j * d + k]
+                d2 += e * e
+            b = 0.0
+            for c in range(qd):
+                sq = 0.0
+                for k in range(d):
+                    e = A[c, i * d + k] - A[c, j * d + k]
+                    sq += e * e
+                b += np.sqrt(sq)
+            de = np.sqrt(d2)
+            lev = np.sqrt(lev2)
+            if on and not (de + b > lev):
+                continue
+            if (not on) and not (de - b <= lev):
+                continue
+            # P(u) = |Δ(u)|² - lev², Δ(u) = Σ_c R_c u^c
+            for c in range(deg + 1):
+                P[c] = 0.0
+            for k in range(d):
+                for a in range(qd + 1):
+                    ra = (
+                        y0[i * d + k] - y0[j * d + k]
+                        if a == 0
+                        else A[a - 1, i * d + k] - A[a - 1, j * d + k]
+                    )
+                    for bb in range(qd + 1):
+                        rb = (
+                            y0[i * d + k] - y0[j * d + k]
+                            if bb == 0
+                            else A[bb - 1, i * d + k] - A[bb - 1, j * d + k]
+                        )
+                        P[a + bb] += ra * rb
+            P[0] -= lev2
+            u = first_crossing(P, deg, on, q.px_W, q.px_crit, q.px_cnt)
+            if u < 0.0:
+                continue
+            if best < 0.0 or u < best - tol_u:
+                best = u
+                npend = 0
+            elif u > best + tol_u:
+                continue
+            elif u < best:
+                best = u
+            q.px_pend[npend, 0] = i
+            q.px_pend[npend, 1] = j
+            npend += 1
+    q.ptr[P_PEND] = npend
+    return best
+
+
+@njit(**_HOT)
+def _log_change(q, t, i, j, on):
+    """One graph change into the run's log (``on``: 1 on, 0 off; ``i = -1``: a switch
+    to scheduled graph ``j``); a full log sets the overflow flag."""
+    e = q.ptr[P_LOG]
+    if e >= q.log_t.size:
+        q.ptr[P_OVER] = 1
+        return
+    q.log_t[e] = t
+    q.log_e[e, 0] = i
+    q.log_e[e, 1] = j
+    q.log_e[e, 2] = on
+    q.ptr[P_LOG] = e + 1
+
+
+@njit(**_HOT)
+def _load_graph(q, p, A):
+    load_adjacency(
+        A,
+        p.n,
+        p.adj_ptr,
+        p.adj_idx,
+        p.adj_val,
+        p.adjacency,
+        p.weights,
+        p.awT,
+        p.c2a,
+        p.uniform,
+        p.lc_L,
+    )
+
+
+@njit(**_HOT)
+def _world_start(q, p, y0):
+    """At the start: a proximity graph's links from the initial positions (§11.6)."""
+    if q.px.size == 0:
+        return
+    n, d = p.n, p.d
+    A = q.px_adj
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = 0.0
+            q.px_on[i, j] = False
+    for i in range(n):
+        for j in range(i + 1, n):
+            d2 = 0.0
+            for k in range(d):
+                e = y0[i * d + k] - y0[j * d + k]
+                d2 += e * e
+            if d2 <= q.px[PX_ON2]:
+                q.px_on[i, j] = q.px_on[j, i] = True
+                A[i, j] = A[j, i] = q.px[PX_W]
+    _load_graph(q, p, A)
+
+
+@njit(**_HOT)
+def _world_at(q, p, t, flips):
+    """At time ``t`` (the loop stands on it): the scheduled switches due (§11.5) and, if
+    ``flips``, the pending proximity link changes (§11.6). Returns whether the graph
+    changed (the loop then evaluates ``f`` afresh)."""
+    changed = False
+    while q.ptr[P_SW] < q.sw_t.size and q.sw_t[q.ptr[P_SW]] <= t:
+        k = q.ptr[P_SW]
+        _load_graph(q, p, q.sw_adj[k])
+        _log_change(q, t, -1, k, 0)
+        q.ptr[P_SW] = k + 1
+        changed = True
+    if flips and q.ptr[P_PEND] > 0:
+        A = q.px_adj
+        for e in range(q.ptr[P_PEND]):
+            i, j = q.px_pend[e, 0], q.px_pend[e, 1]
+            on = not q.px_on[i, j]
+            q.px_on[i, j] = q.px_on[j, i] = on
+            w = q.px[PX_W] if on else 0.0
+            A[i, j] = A[j, i] = w
+            _log_change(q, t, i, j, 1 if on else 0)
+        q.ptr[P_PEND] = 0
+        _load_graph(q, p, A)
+        changed = True
+    return changed
+
+
+@njit(**_HOT)
+def _screen(code, g1, y1, p, tau, top, margin, om):
     """:func:`~formsim.integrate.events.pair_screen` (codes 2, ``EVENT_COINCIDE``) or
     :func:`~formsim.integrate.events.obstacle_screen` (code 1): True proves ``g > 0`` on
-    the step's interpolant, from ``g1 = g(t1, y1) > 0`` and the motion bound ``tau``."""
+    the step's interpolant, from ``g1 = g(t1, y1) > 0`` and the motion bound ``tau``;
+    ``om`` bounds how far an obstacle's centre moves over the step (§11.7; 0 if still)."""
     n, d = p.n, p.d
     if code == 1:
-        if g1 - top > margin:
+        if g1 - (top + om) > margin:
             return True
         C, R = p.centers, p.radius
         for o in range(C.shape[0]):
@@ -1594,7 +1848,7 @@ def _screen(code, g1, y1, p, tau, top, margin):
                 for k in range(d):
                     t = y1[i * d + k] - C[o, k]
                     q += t * t
-                thr = (R[o] + margin) + tau[i]
+                thr = ((R[o] + margin) + tau[i]) + om
                 if not q > thr * thr:
                     return False
         return True
@@ -1692,12 +1946,12 @@ def _chord_event(
         for code in (code_obs, code_agt):
             if code == 0:
                 continue
-            g1 = _g(code, y1, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            g1 = _gp(code, t1, y1, p)
             if g1 > 0:
                 continue
             for j in range(m):
                 dy[j] = y1[j] - y0[j]
-            ga = _g(code, y0, p.n, p.d, p.centers, p.radius, p.collision_distance)
+            ga = _gp(code, t0, y0, p)
             th = _refine(
                 code, t0, ga, t1, g1, t1, y1, chord, t0, t1 - t0, y0, dy, dy, Q, tmp, p, ycand
             )
@@ -1727,6 +1981,7 @@ def _extrema_start(t0, y, p, ext_f, ext_i):
     """:meth:`ExtremaTracker.start <formsim.integrate.extrema.ExtremaTracker.start>`."""
     n, d = p.n, p.d
     m = p.centers.shape[0]
+    _move(t0, p, p.moving_on)
     ext_f[0] = np.inf
     ext_f[1] = t0
     ext_i[0] = ext_i[1] = -1
@@ -1811,22 +2066,44 @@ def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext
                     ext_i[2 + m] += 1
                 if u >= 0.0:
                     ext_f[0], ext_f[1], ext_i[0], ext_i[1] = val, t0 + u * (t1 - t0), i, j
+    # moving obstacles (§11.7): the centre is linear over the step (its knots are
+    # breakpoints), c(u) = c0 + (c1 - c0) u, so x_i(u) - c(u) stays a polynomial
+    moving = p.ob_vmax > 0.0
+    C0 = p.ob_c0
+    if moving:
+        _move(t0, p, p.moving_on)
+        for o in range(m):
+            for k in range(d):
+                C0[o, k] = p.centers[o, k]
+        _move(t1, p, p.moving_on)
     for o in range(m):
         M = np.sqrt(ext_f[2 + o])
+        om = 0.0
+        if moving:
+            for k in range(d):
+                om += (p.centers[o, k] - C0[o, k]) ** 2
+            om = np.sqrt(om)
         for i in range(n):
             d2 = 0.0
             for k in range(d):
                 t = yend[i * d + k] - p.centers[o, k]
                 d2 += t * t
             thr = M + sig[i]
+            if moving:
+                thr = thr + om
             if not d2 < thr * thr:
                 continue
             if d2 < ext_f[2 + o]:
                 ext_f[2 + o], ext_f[2 + m + o], ext_i[2 + o] = d2, t1, i
             for k in range(d):
-                R[0, k] = y0[i * d + k] - p.centers[o, k]
+                if moving:
+                    R[0, k] = y0[i * d + k] - C0[o, k]
+                else:
+                    R[0, k] = y0[i * d + k] - p.centers[o, k]
                 for c in range(q):
                     R[c + 1, k] = Ax[c, i * d + k]
+                if moving:
+                    R[1, k] -= p.centers[o, k] - C0[o, k]
             u, val, capped = _poly_min(R, q, ext_f[2 + o], s, bern, stk, lo, hi, left, right)
             if capped:
                 ext_i[2 + m] += 1
@@ -2005,12 +2282,13 @@ def _run(
     code_agt = EVENT_AGENTS if p.has_agent_event else 0
     if p.has_coincide_event:
         code_agt = EVENT_COINCIDE
-    g_obs = _g(code_obs, y0, n, d, p.centers, p.radius, p.collision_distance) if code_obs else 0.0
-    g_agt = _g(code_agt, y0, n, d, p.centers, p.radius, p.collision_distance) if code_agt else 0.0
+    g_obs = _gp(code_obs, t0, y0, p) if code_obs else 0.0
+    g_agt = _gp(code_agt, t0, y0, p) if code_agt else 0.0
     if q is not None:  # the network's events at t0: broadcast 0, arrivals without delay
         q.hist_meta[3] = kind
         net_breakpoint(q, t0, y0, n, d)
         _net_record(q, 0, t0)
+        _world_start(q, p, y0)  # a proximity graph's links at t0 (§11.6)
     _fun(t0, y, p, q, ws, f, nch, nf)
     nfev = 1
     t = t0
@@ -2054,6 +2332,7 @@ def _run(
                 break
             t_window = t
         t_before = t
+        on_grid = False  # a fixed step that ends on the grid (not cut by a breakpoint)
         if adaptive:
             min_step = 10 * abs(np.nextafter(t, np.inf) - t)  # snap to t_end within it
             tm = max(abs(t), abs(t_end))
@@ -2104,10 +2383,12 @@ def _run(
             t_new = min(t0 + kfix * dt, t_end)  # rk.fixed_step_end
             if t_end - t_new < _LAST_STEP_SLACK * dt:
                 t_new = t_end
+            on_grid = True
             if q is not None:  # a breakpoint first: the grid point next
                 t_land = _land(q, t_new, 0.0)
                 if t_land < t_new:
                     kfix -= 1
+                    on_grid = False
                 t_new = t_land
             hh = t_new - t
             _rk_step(A, B, Cn, nst, t, y, f, hh, K, Ys, ynew, fnew, p, q, ws, nch, nf)
@@ -2156,7 +2437,32 @@ def _run(
             break
         if adaptive:  # the events, the samples and the extrema read it
             _dense_q(K, Q)
+        flips = False
         if q is not None:
+            if q.px.size > 0:  # a proximity link changes in the step: end the step there
+                u = _prox_scan(
+                    q, p, kind, h_last, yold, y, fold, f, Q, _SNAP_T * max(1.0, abs(t_end)) / h_last
+                )
+                if u >= 0.0:
+                    flips = True
+                    te = t_old + u * h_last
+                    if te < t:  # redo the step up to the change, on the graph before it
+                        he = te - t_old
+                        _rk_step(
+                            A, B, Cn, nst, t_old, yold, fold, he, K, Ys, y, f, p, q, ws, nch, nf
+                        )
+                        nfev += nst
+                        if adaptive:
+                            _dense_q(K, Q)
+                        elif on_grid:
+                            kfix -= 1
+                        t = te
+                        h_last = he
+                        ctl[2 + slot] = t
+                        if not (_all_finite(y) and _all_finite(f)):
+                            status = FAIL_NONFINITE
+                            fa = t_old
+                            break
             if q.mode == 1:  # the delayed links read the step from now on
                 hist_push(q, kind, t_old, h_last, yold, y, fold, f, Q)
             if q.hist_meta[H_OVERFLOW] != 0:
@@ -2172,8 +2478,8 @@ def _run(
             if code == 0:
                 continue
             g_prev = g_obs if code == 1 else g_agt
-            g1 = _g(code, y, n, d, p.centers, p.radius, p.collision_distance)
-            if g1 > 0.0 and _screen(code, g1, y, p, tau, top, margin):
+            g1 = _gp(code, t, y, p)
+            if g1 > 0.0 and _screen(code, g1, y, p, tau, top, margin, p.ob_vmax * h_last):
                 hit, th, g_end, capped = False, 0.0, g1, False  # proven free: no probes
             else:
                 hit, th, g_end, capped = _locate(
@@ -2206,14 +2512,27 @@ def _run(
             status = rec
             break
         if q is not None:
-            # broadcasts, arrivals, a new actuator period: f(t, y) jumps (§11.2-11.4)
+            # a graph switch or link change (§11.5-11.6); broadcasts, arrivals, a new
+            # actuator period (§11.2-11.4): f(t, y) jumps
+            jumped = _world_at(q, p, t, flips)
+            if q.ptr[P_OVER] != 0:
+                status = FAIL_GRAPHLOG
+                fa = t
+                fb = float(q.log_t.size)
+                _copy(evy, y)
+                rec_t = t
+                break
             if _at_breakpoint(q, t) and net_breakpoint(q, t, y, n, d):
+                jumped = True
+            if jumped:
                 _fun(t, y, p, q, ws, f, nch, nf)
                 nfev += 1
     if status == OK and n_out < T:  # defensive, as in the driver
         status = FAIL_ENDED
     eva = evb = -1
     if rec:
+        if rec == 1:
+            _move(rec_t, p, p.moving_on)
         eva, evb = _contact(rec, evy, n, d, p.centers, p.radius)
     elif status == FAIL_UNDERFLOW or status == FAIL_MAXSTEPS or status == FAIL_STALLED:
         _copy(evy, y)  # the finite state it gave up at (_AT_STATE), for the diagnosis
@@ -2617,6 +2936,8 @@ def solve_compiled(
         For ``scipy:*`` methods and whatever :func:`params_from_scenario` rejects.
     """
     code, p, t_eval, dtv, dt_given = _prepare(scenario, t_eval, method, dt)
+    if network is not None:
+        p = world_params(p, network)
     y0 = np.array(y0, dtype=np.float64, order="C", copy=True)
     m = y0.size
     if m != 2 * p.n * p.d:
@@ -2644,6 +2965,39 @@ def solve_compiled(
     if loop is not None:
         cbf_counts(loop.protocol, ii)
     return _solution(scenario, t_eval, out, ii, ff, evy, int(max_steps), ext_f, ext_i)
+
+
+def world_params(p: CompiledParams, q) -> CompiledParams:
+    """``p`` with graph arrays of its own, sized for any graph, when the run's graph
+    changes (``q`` has switches or a proximity graph, §11.5-11.6): the loop rewrites
+    them in place (:func:`formsim.backends.world.load_adjacency`)."""
+    if q.sw_t.size == 0 and q.px.size == 0:
+        return p
+    n = p.n
+    cap = max(n * n, 1)
+    p = p._replace(
+        adjacency=p.adjacency.copy(),
+        weights=p.weights.copy(),
+        awT=p.awT.copy() if p.uniform else np.zeros((n, n)),
+        adj_ptr=np.zeros(n + 1, dtype=np.int64),
+        adj_idx=np.zeros(cap, dtype=np.int64),
+        adj_val=np.zeros(cap),
+        lc_L=p.lc_L.copy(),
+    )
+    load_adjacency(
+        p.adjacency,
+        n,
+        p.adj_ptr,
+        p.adj_idx,
+        p.adj_val,
+        p.adjacency,
+        p.weights,
+        p.awT,
+        p.c2a,
+        p.uniform,
+        p.lc_L if p.lc_L.shape[0] == n else np.zeros((0, 0)),
+    )
+    return p
 
 
 def _count_start(p, t0, Y0, ii) -> None:

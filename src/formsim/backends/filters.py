@@ -299,6 +299,7 @@ def cbf_block(y, out, n, d, p, un, work, iwork, count):
         v,
         un,
         p.centers,
+        p.ob_vel,
         p.radius,
         p.cbf_margin,
         p.cbf_d_min,

@@ -58,6 +58,15 @@ class NetState(NamedTuple):
     Scratch: ``seen`` (m,) one receiver's view of the state, ``dly`` (L, m) the delayed
     states, ``outv`` (m,) the law on a view. Record: ``rec_dly`` (T, L, m), the delayed
     states at each output sample (mode 1), for the series.
+
+    The changing world (§11.5-11.6; :mod:`formsim.backends.world`): the switch times
+    ``sw_t`` (S,) and their adjacencies ``sw_adj`` (S, n, n); a proximity graph's
+    ``px`` (range², (range + hysteresis)², weight; zero-size without one), its link
+    state ``px_on`` (n, n) and adjacency ``px_adj`` (n, n), the pairs changing at the
+    located crossing ``px_pend`` (pairs, 2) and the crossing's scratch ``px_A``,
+    ``px_P``, ``px_W``, ``px_crit``, ``px_cnt``; the log of graph changes ``log_t`` (C,),
+    ``log_e`` (C, 3) (i, j, on; i = -1 for a switch to ``sw_adj[j]``). ``ptr`` holds the
+    world's slots after the network's (``world.P_SW`` ...).
     """
 
     mode: int
@@ -87,6 +96,19 @@ class NetState(NamedTuple):
     dly: np.ndarray
     outv: np.ndarray
     rec_dly: np.ndarray
+    sw_t: np.ndarray
+    sw_adj: np.ndarray
+    px: np.ndarray
+    px_on: np.ndarray
+    px_adj: np.ndarray
+    px_pend: np.ndarray
+    px_A: np.ndarray
+    px_P: np.ndarray
+    px_W: np.ndarray
+    px_crit: np.ndarray
+    px_cnt: np.ndarray
+    log_t: np.ndarray
+    log_e: np.ndarray
 
 
 #: Most floats the delay history ring holds (``steps x 5 x 2 n d``), 256 MiB.
@@ -106,11 +128,22 @@ def history_capacity(plan, max_steps: int, m: int) -> int:
 
 
 def net_state(
-    plan, t0: float, y0: np.ndarray, n: int, d: int, max_steps: int, samples: int
+    plan,
+    t0: float,
+    y0: np.ndarray,
+    n: int,
+    d: int,
+    max_steps: int,
+    samples: int,
+    switches=(),
+    proximity=None,
 ) -> NetState:
     """A fresh :class:`NetState` for one run of ``plan`` from ``(t0, y0)``.
 
     Every receiver holds the initial state until its first packet arrives (§11.2).
+    ``switches``: the effective graph changes ``(t, adjacency)`` of
+    :func:`formsim.model.world.graph_changes` (their times among the plan's
+    breakpoints); ``proximity``: a :class:`~formsim.model.world.Proximity` or None.
     """
     m = y0.size
     nd = n * d
@@ -145,11 +178,51 @@ def net_state(
         np.zeros(4, dtype=np.int64),
         np.zeros((P, m)),
         held,
-        np.zeros(4, dtype=np.int64),
+        np.zeros(8, dtype=np.int64),
         np.empty(m),
         np.empty((L, m)),
         np.empty(m),
         np.zeros((samples if L else 0, L, m)),
+        *_world_fields(n, d, switches, proximity),
+    )
+
+
+def _world_fields(n: int, d: int, switches, proximity) -> tuple:
+    """The world's fields of :class:`NetState` (zero-size where unused)."""
+    from .world import LOG_MIN, MAX_CROSS_DEGREE
+
+    S = len(switches)
+    sw_t = np.array([float(t) for t, _ in switches], dtype=np.float64)
+    sw_adj = np.zeros((S, n, n))
+    for k, (_, a) in enumerate(switches):
+        sw_adj[k] = a
+    deg = MAX_CROSS_DEGREE
+    if proximity is not None:
+        r, hy = float(proximity.range), float(proximity.hysteresis)
+        px = np.array([r * r, (r + hy) * (r + hy), float(proximity.weight)])
+        on, adj = np.zeros((n, n), dtype=np.bool_), np.zeros((n, n))
+        pend = np.zeros((max(n * (n - 1) // 2, 1), 2), dtype=np.int64)
+        A = np.zeros((4, n * d))
+    else:
+        px = np.zeros(0)
+        on, adj = np.zeros((0, 0), dtype=np.bool_), np.zeros((0, 0))
+        pend, A = np.zeros((0, 2), dtype=np.int64), np.zeros((0, 0))
+    cap = max(LOG_MIN, 4 * n * n) if (S or proximity is not None) else 0
+    cap = max(cap, S)
+    return (
+        sw_t,
+        sw_adj,
+        px,
+        on,
+        adj,
+        pend,
+        A,
+        np.zeros(deg + 1),
+        np.zeros((deg + 1, deg + 1)),
+        np.zeros((2, deg + 2)),
+        np.zeros(2, dtype=np.int64),
+        np.zeros(cap),
+        np.zeros((cap, 3), dtype=np.int64),
     )
 
 

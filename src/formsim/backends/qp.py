@@ -552,7 +552,9 @@ def cbf_workspace(n, d, n_obs, d_min, u_max, mode) -> tuple[np.ndarray, np.ndarr
 
 
 @njit(**_JIT)
-def cbf_filter(x, v, u_nom, centers, radius, margin, d_min, k0, k1, u_max, bound, out, work, iwork):
+def cbf_filter(
+    x, v, u_nom, centers, cvel, radius, margin, d_min, k0, k1, u_max, bound, out, work, iwork
+):
     """The CBF safety filter for one state: the compiled twin of ``CBFFilter._filter``.
 
     The exponential CBF conditions ``ḧ + k1 ḣ + k0 h >= 0`` (Nguyen & Sreenath 2016) of
@@ -581,6 +583,10 @@ def cbf_filter(x, v, u_nom, centers, radius, margin, d_min, k0, k1, u_max, bound
         The nominal input (m/s²).
     centers : (n_obs, d) float64
         Obstacle centres (m); ``n_obs`` may be 0.
+    cvel : (n_obs, d) float64
+        The centres' velocities (m/s; docs/equations.md §11.7): an obstacle row reads the
+        relative velocity ``v_i - dO_k/dt`` (``d²O_k/dt² = 0``: piecewise-linear motion),
+        so ``ḣ = 2 (x_i - O_k)·(v_i - dO_k/dt)``; zeros for still obstacles.
     radius : (n_obs,) float64
         Obstacle radii (m).
     margin, d_min, k0, k1 : float
@@ -634,16 +640,16 @@ def cbf_filter(x, v, u_nom, centers, radius, margin, d_min, k0, k1, u_max, bound
             gc[r, c] = 0.0
     row = 0
     for i in range(n):
-        vv = 0.0
-        for c in range(dd):
-            vv += v[i, c] * v[i, c]
         for k in range(n_obs):
             hb = 0.0
             hdot = 0.0
+            vv = 0.0
             for c in range(dd):
                 rel = x[i, c] - centers[k, c]
+                w = v[i, c] - cvel[k, c]
                 hb += rel * rel
-                hdot += rel * v[i, c]
+                hdot += rel * w
+                vv += w * w
                 gc[row, i * dd + c] = -2.0 * rel
             rk = radius[k] + margin
             hc[row] = 2.0 * vv + k1 * (2.0 * hdot) + k0 * (hb - rk * rk)

@@ -457,7 +457,9 @@ def series_compiled(scenario, t, x, v, params=None, infeasible=None):
     scal = np.empty((T, _NSCAL))
     clear = np.empty((T, p.centers.shape[0]))
     inside = np.empty(T, dtype=np.bool_)
-    if T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
+    # moving obstacles keep their centres in p (dense._move): one thread per parameter set
+    still = p.moving_on is None
+    if still and T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
         _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, _threads(T))
     else:
         _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside)
@@ -503,6 +505,8 @@ def batch_series(scenario, t, Y, n_out, params=None):
     inside : ndarray of bool, shape (B, T)
     """
     p = params if params is not None else params_from_scenario(scenario)
+    if p.moving_on is not None:  # centres written in p (dense._move): not across threads
+        raise ValueError("batch_series: moving obstacles need one run per parameter set")
     B, T = Y.shape[0], Y.shape[1]
     scal = np.empty((B, T, _NSCAL))
     clear = np.empty((B, T, p.centers.shape[0]))

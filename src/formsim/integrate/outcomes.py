@@ -80,6 +80,11 @@ class Outcome(enum.Enum):
         "the delay history ({capacity:.0f} steps) ran out at t={t:.6g} s: the steps within "
         "the longest network.delay outnumber it; loosen time.rtol or shorten network.delay",
     )
+    GRAPH_LOG_FULL = (
+        "failed",
+        "the graph changed more than {capacity:.0f} times by t={t:.6g} s (links chattering "
+        "at graph.range?): widen graph.hysteresis or shorten time.t_final",
+    )
     SAMPLE_NONFINITE = ("failed", "non-finite interpolated state")
     SCIPY_FAILED = ("failed", "scipy solver failed at t={t:.9g} s: {reason}")
     # -- formsim.simulate, packaging the stored samples ---------------------------

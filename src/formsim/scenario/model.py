@@ -19,11 +19,11 @@ from ..checks import bounded, describe, real_array, real_scalar
 from ..errors import FormsimError, ScenarioError
 from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
-from ..model.world import World
 from ..model.network import GilbertElliott, Network
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
 from ..model.sparse import SparseFormation, SparseGraph, template_distances
+from ..model.world import World
 from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
 from .budget import check_memory, check_sparse_memory, check_work, output_samples
 from .generators import SPARSE_MIN_AGENTS, generate_obstacles, grid_points, knn_edges
