@@ -29,9 +29,12 @@ __all__ = [
     "GraphLog",
     "GraphSwitch",
     "Proximity",
+    "Schedule",
     "World",
+    "centers_at",
     "graph_changes",
     "proximity_adjacency",
+    "velocities_at",
     "world_active",
 ]
 
@@ -59,15 +62,38 @@ class Proximity:
 
 
 @dataclass(frozen=True, eq=False)
+class Schedule:
+    """A generated schedule, ``[graph] schedule = "periodic"`` or ``"markov"``.
+
+    Kept beside its expansion (:attr:`World.switches`) so that a scenario writes the
+    generator back (``to_dict``), not thousands of switches.
+
+    ``"periodic"``: ``graphs[k mod len(graphs)]`` on ``[k period, (k + 1) period)`` (s).
+    ``"markov"``: every edge of the initial graph is an independent two-state chain, on at
+    ``t = 0``, leaving "on" at ``rate_fail`` and "off" at ``rate_recover`` (1/s), drawn
+    from ``SeedSequence(seed, spawn_key=(j, i))`` for the edge ``j -> i``.
+    """
+
+    kind: str
+    period: float | None = None
+    graphs: tuple[Graph, ...] = ()
+    rate_fail: float | None = None
+    rate_recover: float | None = None
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
 class World:
     """The graph over time: a switching schedule or a proximity graph (or neither).
 
     ``switches`` are sorted by strictly increasing ``t > 0``; a schedule and a proximity
-    graph exclude each other.
+    graph exclude each other. ``schedule``: the generator the switches were expanded
+    from, or None for explicit ``[[graph.switch]]`` entries (or no schedule).
     """
 
     switches: tuple[GraphSwitch, ...] = ()
     proximity: Proximity | None = None
+    schedule: Schedule | None = None
 
     def graph_at(self, initial: Graph, t: float) -> Graph:
         """The scheduled graph at time ``t`` (right-continuous); ``initial`` before the
@@ -100,6 +126,30 @@ def world_active(scenario) -> bool:
     if w is not None and (w.proximity is not None or graph_changes(scenario)):
         return True
     return any(getattr(o, "moving", False) for o in scenario.obstacles)
+
+
+def centers_at(obstacles, t) -> np.ndarray:
+    """The centres ``O_k(t)`` of ``obstacles`` (§11.7): ``(m, d)`` for a scalar ``t``,
+    ``t.shape + (m, d)`` for an array of times (each obstacle's
+    :meth:`~formsim.model.obstacles.Obstacle.center_at`)."""
+    tt = np.asarray(t, dtype=float)
+    flat = tt.reshape(-1)
+    obstacles = tuple(obstacles)
+    d = obstacles[0].dim if obstacles else 0
+    out = np.empty((flat.size, len(obstacles), d))
+    for k, o in enumerate(obstacles):
+        out[:, k, :] = o.center_at(flat).reshape(flat.size, d)
+    return out.reshape(tt.shape + (len(obstacles), d))
+
+
+def velocities_at(obstacles, t: float) -> np.ndarray:
+    """The centres' velocities ``dO_k/dt`` at ``t`` (right-continuous), ``(m, d)``."""
+    obstacles = tuple(obstacles)
+    d = obstacles[0].dim if obstacles else 0
+    out = np.zeros((len(obstacles), d))
+    for k, o in enumerate(obstacles):
+        out[k] = o.velocity_at(float(t))
+    return out
 
 
 def proximity_adjacency(x, prox: Proximity, previous=None) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Generators for large scenarios: jittered grids, k-nearest-neighbour pairs, random obstacles.
+"""Generators for large scenarios: jittered grids, k-nearest-neighbour pairs, random obstacles,
+and the graph schedules of a changing world (periodic and Markov switching, §11.5).
 
 They let a TOML file describe 100,000 agents in a few lines (docs/scenarios.md,
 "Generators"). Every draw comes from a ``numpy.random.Generator`` seeded through
@@ -22,6 +23,10 @@ __all__ = [
     "grid_points",
     "knn_edges",
     "generate_obstacles",
+    "MAX_SWITCHES",
+    "MAX_SWITCH_ENTRIES",
+    "periodic_switches",
+    "markov_switches",
 ]
 
 #: Above this many agents, a scenario with ``graph.knn`` and ``formation.pairs = "graph"``
@@ -35,6 +40,11 @@ MAX_GENERATED_OBSTACLES = 100_000
 #: Rounds of candidate draws an obstacle generator makes before giving up; each round
 #: draws ``max(1024, 4 x missing)`` candidates.
 OBSTACLE_DRAW_ROUNDS = 20
+#: The most graph switches a schedule may hold (explicit entries or a generator's).
+MAX_SWITCHES = 100_000
+#: The most adjacency entries all the switches' graphs may hold together (1 GiB of floats):
+#: each switch of a Markov schedule stores its own ``n x n`` matrix.
+MAX_SWITCH_ENTRIES = 2**27
 
 
 def grid_points(spec: dict, n: int, dim: int, rng: np.random.Generator, where: str) -> np.ndarray:
@@ -144,6 +154,13 @@ def generate_obstacles(spec: dict, where: str, dim: int, positions: np.ndarray):
             raise ScenarioError(
                 f"{where}.{key}", "does not apply with count (the generator draws the centres)"
             )
+    for key in ("velocity", "path"):
+        if key in spec:
+            raise ScenarioError(
+                f"{where}.{key}",
+                "does not apply with count (the generator draws still obstacles); "
+                "give a moving obstacle its own [[obstacles]] entry with center",
+            )
     count = _integer(spec, "count", where, minimum=1)
     if count > MAX_GENERATED_OBSTACLES:
         raise ScenarioError(
@@ -194,3 +211,118 @@ def generate_obstacles(spec: dict, where: str, dim: int, positions: np.ndarray):
     c = np.concatenate(centers)
     r = np.concatenate(radii)
     return c, r, np.full(count, big_r)
+
+
+def periodic_switches(graphs: tuple, period: float, t_final: float) -> list[tuple[float, object]]:
+    """The switches ``(t, graph)`` of ``[graph] schedule = "periodic"`` (§11.5).
+
+    ``graphs[k mod L]`` holds on ``[k period, (k + 1) period)``: a switch at every
+    ``t = k period < t_final``, ``k >= 1`` (``graphs[0]`` is the graph at ``t = 0``). Each
+    time is ``k * period``, not a running sum, so no rounding accumulates. One graph only:
+    nothing ever changes, so no switch.
+    """
+    L = len(graphs)
+    if L < 2:
+        return []
+    count = max(0, int(np.ceil(t_final / period)) - 1)
+    while count > 0 and count * period >= t_final:  # the float ratio may be one off
+        count -= 1
+    while (count + 1) * period < t_final:
+        count += 1
+    if count > MAX_SWITCHES:
+        raise ScenarioError(
+            "graph.period",
+            f"({period:g} s) over time.t_final = {t_final:g} s gives {count} graph switches, "
+            f"over the limit of {MAX_SWITCHES}; lengthen graph.period or shorten the run",
+        )
+    return [(k * period, graphs[k % L]) for k in range(1, count + 1)]
+
+
+def _edge_flips(rng, rates: np.ndarray, t_final: float, room: int) -> np.ndarray | None:
+    """The flip times ``< t_final`` of one edge's chain (on at 0): holding times
+    ``E_k / rates[k mod 2]`` with ``E_k`` standard exponential, drawn in chunks of a fixed
+    sequence of sizes (16, 32, ... 4096), so the times depend on the seed alone. None once
+    more than ``room`` flips are found."""
+    times = []
+    t, k, chunk, found = 0.0, 0, 16, 0
+    while True:
+        hold = rng.standard_exponential(chunk) / rates[(k + np.arange(chunk)) % 2]
+        ts = t + np.cumsum(hold)
+        below = int(np.searchsorted(ts, t_final, side="left"))  # ts < t_final
+        times.append(ts[:below])
+        found += below
+        if found > room:
+            return None
+        if below < chunk:
+            return np.concatenate(times)
+        t, k, chunk = float(ts[-1]), k + chunk, min(2 * chunk, 4096)
+
+
+def markov_switches(
+    adjacency: np.ndarray, rate_fail: float, rate_recover: float, seed: int, t_final: float
+) -> list[tuple[float, np.ndarray]]:
+    """The switches ``(t, adjacency)`` of ``[graph] schedule = "markov"`` (§11.5).
+
+    Every edge ``j -> i`` of ``adjacency`` (``a_ij > 0``) is an independent continuous-time
+    two-state Markov chain, on at ``t = 0``, that turns off at rate ``rate_fail`` and back
+    on at ``rate_recover`` (1/s): exponential holding times drawn from
+    ``default_rng(SeedSequence(seed, spawn_key=(j, i)))``, so one edge's draws do not
+    depend on the others'. Each flip time ``< t_final`` is a switch to the adjacency with
+    the edges that are off zeroed (flips at one time, which continuous draws make
+    improbable, are one switch).
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``graph.rate_fail`` when more than :data:`MAX_SWITCHES` switches would
+        result, or when their matrices would exceed :data:`MAX_SWITCH_ENTRIES` entries.
+    """
+    a = np.asarray(adjacency, dtype=float)
+    n = a.shape[0]
+    rows, cols = np.nonzero(a > 0)
+    rates = np.array([rate_fail, rate_recover], dtype=float)
+    room = min(MAX_SWITCHES, MAX_SWITCH_ENTRIES // max(1, n * n))
+
+    def too_many():
+        what = (
+            f"more than {MAX_SWITCHES} graph switches"
+            if room == MAX_SWITCHES
+            else f"more than {room} graph switches of {n} x {n} matrices (1 GiB)"
+        )
+        return ScenarioError(
+            "graph.rate_fail",
+            f"({rate_fail:g}/s) with graph.rate_recover ({rate_recover:g}/s) on {rows.size} "
+            f"edges up to time.t_final = {t_final:g} s gives {what}; lower the rates or "
+            "shorten the run",
+        )
+
+    times, which = [], []
+    total = 0
+    for e, (i, j) in enumerate(zip(rows.tolist(), cols.tolist(), strict=True)):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(j, i)))
+        ts = _edge_flips(rng, rates, t_final, room - total)
+        if ts is None:
+            raise too_many()
+        total += ts.size
+        times.append(ts)
+        which.append(np.full(ts.size, e, dtype=np.int64))
+    if total == 0:
+        return []
+    t_all = np.concatenate(times)
+    e_all = np.concatenate(which)
+    order = np.argsort(t_all, kind="stable")
+    t_all, e_all = t_all[order], e_all[order]
+    on = np.ones(rows.size, dtype=bool)
+    current = a.copy()
+    out = []
+    start = 0
+    while start < t_all.size:
+        stop = start + 1
+        while stop < t_all.size and t_all[stop] == t_all[start]:
+            stop += 1
+        for e in e_all[start:stop].tolist():
+            on[e] = not on[e]
+            current[rows[e], cols[e]] = a[rows[e], cols[e]] if on[e] else 0.0
+        out.append((float(t_all[start]), current.copy()))
+        start = stop
+    return out

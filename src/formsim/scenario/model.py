@@ -10,29 +10,39 @@ from __future__ import annotations
 import copy
 import difflib
 import numbers
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from ..checks import bounded, describe, real_array, real_scalar
-from ..errors import FormsimError, ScenarioError
+from ..errors import FormsimError, FormsimWarning, ScenarioError
 from ..model.formation import SHAPES, SOLIDS, Formation, shape_points
 from ..model.graph import KINDS, Graph
-from ..model.world import World
 from ..model.network import GilbertElliott, Network
 from ..model.obstacles import Obstacle
 from ..model.potentials import KERNELS, Kernel
 from ..model.sparse import SparseFormation, SparseGraph, template_distances
+from ..model.world import GraphSwitch, Proximity, Schedule, World, proximity_adjacency
 from ..protocols.build import PROTOCOL_NAMES, PROTOCOL_OPTIONS
 from .budget import check_memory, check_sparse_memory, check_work, output_samples
-from .generators import SPARSE_MIN_AGENTS, generate_obstacles, grid_points, knn_edges
+from .generators import (
+    MAX_SWITCHES,
+    SPARSE_MIN_AGENTS,
+    generate_obstacles,
+    grid_points,
+    knn_edges,
+    markov_switches,
+    periodic_switches,
+)
 from .schema import (
     GENERATOR_KEYS,
     LOSS_KEYS,
     SCHEMA,
     TEMPLATE_GENERATOR_KEYS,
     VELOCITY_GENERATOR_KEYS,
+    WORLD_GRAPH_KEYS,
     _integer,
     _number,
     _require,
@@ -54,6 +64,8 @@ __all__ = [
 ]
 
 METHOD_NAMES = ("rk4", "dopri5")
+#: ``[graph] schedule``: the generators of a switching graph (§11.5).
+SCHEDULES = ("periodic", "markov")
 #: The scipy ``OdeSolver`` classes a scenario may name as ``"scipy:<name>"``: each takes
 #: ``rtol``, ``atol`` and ``max_step`` (``OdeSolver`` itself, also a subclass of itself,
 #: takes none of them).
@@ -247,18 +259,23 @@ class Scenario:
             source = copy.deepcopy(self.source)
             source["agents"].update(positions=x.tolist(), velocities=v.tolist())
             return replace(self, positions=x, velocities=v, source=source)
+        graph = self.graph
+        if self.world.proximity is not None:
+            # The proximity graph at t = 0 is the new start's (§11.6).
+            a = proximity_adjacency(x, self.world.proximity)
+            graph = Graph(a, field="graph", warn=False)
         check_start(
             x,
             self.obstacles,
             self.collision_distance,
             self.protocol,
             self.formation,
-            self.graph.adjacency,
+            graph.adjacency,
             self.pairs,
         )
         x.setflags(write=False)
         v.setflags(write=False)
-        return replace(self, positions=x, velocities=v)
+        return replace(self, positions=x, velocities=v, graph=graph)
 
     def replace_protocol(self, name: str, **options) -> Scenario:
         """A copy run under another protocol, e.g. ``replace_protocol("paper+cbf")``.
@@ -297,7 +314,13 @@ class Scenario:
             return replace(self, time=time)
         _check_network_time(time, self.network, self.n)
         check_memory(self.n, self.dim, samples, len(self.obstacles), time.method, n_key=key)
-        out = replace(self, time=time)
+        world = self.world
+        if world.schedule is not None and time.t_final != self.time.t_final:
+            # A generated schedule is expanded up to t_final (§11.5): expand it again.
+            gsec = _graph_to_dict(self.graph, world)
+            points = self.formation.points
+            _, world = _world_from_dict(gsec, self.n, points, self.positions, time.t_final)
+        out = replace(self, time=time, world=world)
         check_work(out, n_key=key)
         return out
 
@@ -323,7 +346,7 @@ class Scenario:
                 "positions": self.positions.tolist(),
                 "velocities": self.velocities.tolist(),
             }
-            d["graph"] = {"adjacency": self.graph.adjacency.tolist()}
+            d["graph"] = _graph_to_dict(self.graph, self.world)
             d["formation"] = {"distances": self.formation.distances.tolist(), "pairs": self.pairs}
         d["protocol"] = {k: v for k, v in self.protocol.__dict__.items() if k != "options"}
         for key, opts in self.protocol.options.items():
@@ -346,14 +369,7 @@ class Scenario:
             if "obstacles" in self.source:
                 d["obstacles"] = copy.deepcopy(self.source["obstacles"])
         elif self.obstacles:
-            d["obstacles"] = [
-                {
-                    "center": o.center.tolist(),
-                    "radius": o.radius,
-                    "detection_radius": o.detection_radius,
-                }
-                for o in self.obstacles
-            ]
+            d["obstacles"] = [_obstacle_to_dict(o) for o in self.obstacles]
         if self.reference is not None:
             ref = self.reference
             d["reference"] = {
@@ -434,6 +450,39 @@ class Scenario:
         return placeholder.sub(lambda m: inline(arrays[m.group(1)]), "".join(out))
 
 
+def _graph_to_dict(graph: Graph, world: World) -> dict:
+    """``[graph]`` as plain data, fully resolved: the adjacency at ``t = 0`` and the
+    switches, or the generator (not its expansion), or the proximity graph."""
+    if world.proximity is not None:
+        p = world.proximity
+        return {
+            "kind": "proximity",
+            "range": p.range,
+            "weight": p.weight,
+            "hysteresis": p.hysteresis,
+        }
+    sched = world.schedule
+    if sched is not None and sched.kind == "periodic":
+        return {
+            "schedule": "periodic",
+            "period": sched.period,
+            "graphs": [{"adjacency": g.adjacency.tolist()} for g in sched.graphs],
+        }
+    out: dict[str, Any] = {"adjacency": graph.adjacency.tolist()}
+    if sched is not None:
+        out.update(
+            schedule="markov",
+            rate_fail=sched.rate_fail,
+            rate_recover=sched.rate_recover,
+            seed=sched.seed,
+        )
+    elif world.switches:
+        out["switch"] = [
+            {"t": s.t, "adjacency": s.graph.adjacency.tolist()} for s in world.switches
+        ]
+    return out
+
+
 def _check_parts(sc: Scenario) -> None:
     """Types and shapes of a :class:`Scenario`'s fields (values are checked on loading)."""
     kinds = {
@@ -445,6 +494,7 @@ def _check_parts(sc: Scenario) -> None:
         "protocol": ProtocolConfig,
         "actuator": Actuator,
         "network": Network,
+        "world": World,
         "obstacles": tuple,
     }
     for key, cls in kinds.items():
@@ -706,16 +756,21 @@ def _generate(
     )
 
 
-def _graph_from_dict(g: dict, n: int, points: np.ndarray | None = None) -> Graph:
+def _graph_from_dict(
+    g: dict, n: int, points: np.ndarray | None = None, *, where: str = "graph", warn: bool = True
+) -> Graph:
+    """The graph of ``[graph]``'s own keys, or of a schedule's entry (``where`` names it,
+    ``graph.switch[2]``; such an entry has no ``knn``). ``warn``: the graph warns when it
+    has no directed spanning tree (a schedule warns once, for the union instead)."""
     given = [k for k in ("adjacency", "edges", "kind", "knn") if k in g]
     if len(given) != 1:
         which = "adjacency, edges, kind or knn" if "knn" in given else "adjacency, edges or kind"
         raise ScenarioError(
-            "graph",
+            where,
             f"give exactly one of {which}" + (f" (got {', '.join(given)})" if given else ""),
         )
     if "symmetric" in g and "knn" not in g:
-        raise ScenarioError("graph.symmetric", "only applies with graph.knn")
+        raise ScenarioError(f"{where}.symmetric", "only applies with graph.knn")
     if "knn" in g:
         # Small scenarios: the kNN edges of the formation's points as a dense Graph, so
         # that everything downstream is as for any other graph.
@@ -723,35 +778,181 @@ def _graph_from_dict(g: dict, n: int, points: np.ndarray | None = None) -> Graph
         indptr, cols = knn_edges(points, k, symmetric)
         a = np.zeros((n, n))
         a[np.repeat(np.arange(n), np.diff(indptr)), cols] = weight
-        return Graph(a, field="graph.knn")
+        return Graph(a, field="graph.knn", warn=warn)
     if "weight" in g and "kind" not in g and "knn" not in g:
         raise ScenarioError(
-            "graph.weight",
-            f"only applies with graph.kind; with graph.{given[0]} give each edge's weight "
+            f"{where}.weight",
+            f"only applies with {where}.kind; with {where}.{given[0]} give each edge's weight "
             + ("in the matrix" if given[0] == "adjacency" else "as [from, to, weight]"),
         )
     try:
         if "adjacency" in g:
-            arr = real_array("graph.adjacency", g["adjacency"], ndim=2)
+            arr = real_array(f"{where}.adjacency", g["adjacency"], ndim=2)
             if arr.shape != (n, n):
                 raise ScenarioError(
-                    "graph.adjacency",
+                    f"{where}.adjacency",
                     f"must be {n} x {n} for {n} agents, got {arr.shape[0]} x {arr.shape[1]}",
                 )
-            return Graph(arr)
+            return Graph(arr, field=f"{where}.adjacency", warn=warn)
         if "edges" in g:
             if not isinstance(g["edges"], list):
-                raise ScenarioError("graph.edges", "must be a list of [from, to(, weight)]")
+                raise ScenarioError(f"{where}.edges", "must be a list of [from, to(, weight)]")
             if nesting_depth(g["edges"], 2)[0] > 2:
-                raise ScenarioError("graph.edges", "each edge is [from, to] or [from, to, weight]")
-            return Graph.from_edges(n, g["edges"])
-        kind = _string(g, "kind", "graph", choices=KINDS)
-        weight = _number(g, "weight", "graph", 1.0, positive=True)
-        return Graph.kind(kind, n, weight=weight)
+                raise ScenarioError(
+                    f"{where}.edges", "each edge is [from, to] or [from, to, weight]"
+                )
+            return Graph.from_edges(n, g["edges"], field=f"{where}.edges", warn=warn)
+        if where != "graph" and g.get("kind") == "proximity":
+            raise ScenarioError(
+                f"{where}.kind",
+                "a proximity graph follows the agents' positions and cannot be scheduled; "
+                "give [graph] kind = 'proximity' alone, or a fixed kind here",
+            )
+        kind = _string(
+            g, "kind", where, choices=KINDS + (("proximity",) if where == "graph" else ())
+        )
+        weight = _number(g, "weight", where, 1.0, positive=True)
+        return Graph.kind(kind, n, weight=weight, warn=warn)
     except ScenarioError:
         raise
     except FormsimError as exc:
         raise ScenarioError(exc.field, exc.reason) from None
+
+
+def _graph_keys(gsec: dict) -> dict:
+    """``[graph]`` without the keys of a changing world: what :func:`_graph_from_dict` reads."""
+    return {k: v for k, v in gsec.items() if k not in WORLD_GRAPH_KEYS}
+
+
+def _world_from_dict(
+    gsec: dict, n: int, points: np.ndarray, positions: np.ndarray, t_final: float
+) -> tuple[Graph, World]:
+    """The graph at ``t = 0`` and the :class:`World` of ``[graph]`` (§11.5-11.6).
+
+    ``[[graph.switch]]`` entries, a ``schedule`` generator (``"periodic"``, ``"markov"``,
+    expanded here up to ``t_final``) or ``kind = "proximity"``; none of them: the fixed
+    graph of ``[graph]`` and the empty world. With a schedule no graph warns by itself;
+    one warning says so if the union of the schedule's graphs has no spanning tree.
+    """
+    schedule = _string(gsec, "schedule", "graph", choices=SCHEDULES) if "schedule" in gsec else None
+    proximity = gsec.get("kind") == "proximity"
+    owners = {
+        "period": "periodic",
+        "graphs": "periodic",
+        "rate_fail": "markov",
+        "rate_recover": "markov",
+        "seed": "markov",
+    }
+    for key, owner in owners.items():
+        if key in gsec and schedule != owner:
+            raise ScenarioError(f"graph.{key}", f"only applies with graph.schedule = {owner!r}")
+    for key in ("range", "hysteresis"):
+        if key in gsec and not proximity:
+            raise ScenarioError(f"graph.{key}", "only applies with graph.kind = 'proximity'")
+    if proximity:
+        for key in ("switch", "schedule"):
+            if key in gsec:
+                raise ScenarioError(
+                    f"graph.{key}",
+                    "does not apply with graph.kind = 'proximity': its links follow the "
+                    "agents' distances (§11.6); remove one of them",
+                )
+        for key in ("adjacency", "edges", "knn", "symmetric"):
+            if key in gsec:
+                raise ScenarioError(
+                    f"graph.{key}",
+                    "does not apply with graph.kind = 'proximity' (the links follow the "
+                    "agents' distances, §11.6); remove it",
+                )
+        prox = Proximity(
+            range=_number(gsec, "range", "graph", positive=True),
+            weight=_number(gsec, "weight", "graph", 1.0, positive=True),
+            hysteresis=_number(gsec, "hysteresis", "graph", 0.0, nonnegative=True),
+        )
+        graph = Graph(proximity_adjacency(positions, prox), field="graph", warn=False)
+        return graph, World(proximity=prox)
+    if schedule is not None and "switch" in gsec:
+        raise ScenarioError(
+            "graph.switch",
+            f"give either [[graph.switch]] entries or graph.schedule ({schedule!r}), not both",
+        )
+    if schedule == "periodic":
+        for key in ("adjacency", "edges", "kind", "knn", "weight", "symmetric"):
+            if key in gsec:
+                raise ScenarioError(
+                    f"graph.{key}",
+                    "does not apply with graph.schedule = 'periodic': the graphs are "
+                    "graph.graphs = [{ kind = ... }, { edges = ... }, ...]; move it there",
+                )
+        period = _number(gsec, "period", "graph", positive=True)
+        entries = _require(gsec, "graphs", "graph")
+        if not entries:
+            raise ScenarioError(
+                "graph.graphs", "needs at least one graph, e.g. [{ kind = 'ring' }]"
+            )
+        graphs = tuple(
+            _graph_from_dict(e, n, where=f"graph.graphs[{k}]", warn=False)
+            for k, e in enumerate(entries)
+        )
+        switches = tuple(GraphSwitch(t, g) for t, g in periodic_switches(graphs, period, t_final))
+        _warn_union(graphs)
+        return graphs[0], World(switches, schedule=Schedule("periodic", period, graphs))
+    graph = _graph_from_dict(
+        _graph_keys(gsec), n, points, warn=schedule is None and "switch" not in gsec
+    )
+    if schedule == "markov":
+        rate_fail = _number(gsec, "rate_fail", "graph", positive=True)
+        rate_recover = _number(gsec, "rate_recover", "graph", positive=True)
+        seed = _integer(gsec, "seed", "graph", 0)
+        if seed >= SEED_LIMIT:
+            raise ScenarioError(
+                "graph.seed", f"({describe(seed)}) must be below 2**63 (a TOML integer)"
+            )
+        flips = markov_switches(graph.adjacency, rate_fail, rate_recover, seed, t_final)
+        switches = tuple(GraphSwitch(t, Graph(a, field="graph", warn=False)) for t, a in flips)
+        _warn_union((graph,))
+        return graph, World(
+            switches, schedule=Schedule("markov", None, (), rate_fail, rate_recover, seed)
+        )
+    if "switch" not in gsec:
+        return graph, World()
+    entries = gsec["switch"]
+    if len(entries) > MAX_SWITCHES:
+        raise ScenarioError(
+            "graph.switch", f"has {len(entries)} entries, over the limit of {MAX_SWITCHES}"
+        )
+    switches = []
+    last = 0.0
+    for k, e in enumerate(entries):
+        where = f"graph.switch[{k}]"
+        t = real_scalar(f"{where}.t", _require(e, "t", where), positive=True)
+        if not t > last:
+            raise ScenarioError(
+                f"{where}.t",
+                f"({t:g}) must be after the previous switch ({last:g} s): switch times "
+                "strictly increase",
+            )
+        last = t
+        g = _graph_from_dict(
+            {k2: v for k2, v in e.items() if k2 != "t"}, n, where=where, warn=False
+        )
+        switches.append(GraphSwitch(t, g))
+    _warn_union((graph, *(s.graph for s in switches)))
+    return graph, World(tuple(switches))
+
+
+def _warn_union(graphs) -> None:
+    """One :class:`FormsimWarning` if the union of a schedule's graphs has no directed
+    spanning tree (each graph alone may lack one: the union is what can still reach
+    consensus, §11.5)."""
+    union = sum((np.asarray(g.adjacency) > 0).astype(float) for g in graphs)
+    if union.shape[0] > 1 and not Graph(union, field="graph", warn=False).has_spanning_tree:
+        warnings.warn(
+            "graph: the union of the schedule's graphs has no directed spanning tree, so "
+            "velocity consensus cannot be reached; add edges so that some agent reaches all",
+            FormsimWarning,
+            stacklevel=4,
+        )
 
 
 def _knn_options(g: dict) -> tuple[int, bool, float]:
@@ -1121,9 +1322,11 @@ def _scenario_from_dict(data: dict) -> Scenario:
     bounded("agents.positions", positions)
     bounded("agents.velocities", velocities)
     if sparse:
+        _check_sparse_still(gsec, obs_list)
         graph, formation = _sparse_parts(gsec, points)
+        world = World()
     else:
-        graph = _graph_from_dict(gsec, n, points)
+        graph, world = _world_from_dict(gsec, n, points, positions, time.t_final)
     pairs = _string(fsec, "pairs", "formation", "all", choices=("all", "graph"))
     protocol = _protocol_from_dict(data.get("protocol", {}))
     actuator = _actuator_from_dict(data.get("actuator", {}))
@@ -1137,9 +1340,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
         for key in ("count", "region", "clearance", "seed"):
             if key in ob:
                 raise ScenarioError(f"{where}.{key}", "only applies with count (a generator)")
-        for key in ("center", "radius", "detection_radius"):
-            _require(ob, key, where)
-        obstacle = Obstacle(ob["center"], ob["radius"], ob["detection_radius"], field=where)
+        obstacle = _obstacle_from_dict(ob, where)
         if obstacle.dim != dim:
             raise ScenarioError(
                 f"{where}.center", f"has {obstacle.dim} coordinates but agents live in {dim}-D"
@@ -1218,6 +1419,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
         protocol=protocol,
         actuator=actuator,
         network=network,
+        world=world,
         pairs=pairs,
         obstacles=tuple(obstacles),
         reference=reference,
@@ -1257,12 +1459,82 @@ def _generated_count(ob) -> int:
     return 1
 
 
+def _obstacle_from_dict(ob: dict, where: str) -> Obstacle:
+    """One ``[[obstacles]]`` entry with a ``center``, still or moving (§11.7).
+
+    ``velocity = [...]`` (m/s) or ``path = [[t, x, y(, z)], ...]``; with a path ``center``
+    may be left out (it is the first waypoint's position) and, if given, must equal it.
+    """
+    if "velocity" in ob and "path" in ob:
+        raise ScenarioError(f"{where}.path", "give either velocity or path, not both")
+    center = ob.get("center")
+    if center is None and "path" in ob:
+        pth = real_array(f"{where}.path", ob["path"], ndim=2)
+        if pth.shape[0] < 1 or pth.shape[1] < 2:
+            raise ScenarioError(
+                f"{where}.path",
+                f"must be a list of [t, x, y(, z)] waypoints (got shape {list(pth.shape)})",
+            )
+        center = pth[0, 1:]
+    for key in ("center", "radius", "detection_radius"):
+        if key != "center" or center is None:
+            _require(ob, key, where)
+    obstacle = Obstacle(
+        center,
+        ob["radius"],
+        ob["detection_radius"],
+        velocity=ob.get("velocity"),
+        path=ob.get("path"),
+        field=where,
+    )
+    if obstacle.path is not None and not np.array_equal(obstacle.center, obstacle.path[0, 1:]):
+        raise ScenarioError(
+            f"{where}.center",
+            f"({obstacle.center.tolist()}) must equal the first waypoint's position "
+            f"({obstacle.path[0, 1:].tolist()}) of {where}.path; make them equal or remove "
+            "center",
+        )
+    return obstacle
+
+
+def _obstacle_to_dict(o: Obstacle) -> dict:
+    """One obstacle as an ``[[obstacles]]`` entry (with its motion, §11.7)."""
+    out: dict[str, Any] = {
+        "center": o.center.tolist(),
+        "radius": o.radius,
+        "detection_radius": o.detection_radius,
+    }
+    if o.velocity is not None:
+        out["velocity"] = o.velocity.tolist()
+    if o.path is not None:
+        out["path"] = o.path.tolist()
+    return out
+
+
 def _generated_obstacles(ob: dict, where: str, dim: int, positions: np.ndarray) -> list:
     centers, radius, big_r = generate_obstacles(ob, where, dim, positions)
     return [
         Obstacle(c, float(r), float(R), field=where)
         for c, r, R in zip(centers, radius, big_r, strict=True)
     ]
+
+
+def _check_sparse_still(gsec: dict, obs_list: list) -> None:
+    """Refuse a changing world (§11.5-11.7) in a scenario stored sparsely, by key: the
+    sparse engine runs a fixed graph and still obstacles."""
+    why = (
+        "the scenario is stored sparsely (more than 1000 agents, graph.knn, formation.pairs "
+        "= 'graph') and the sparse engine runs a fixed graph and still obstacles"
+    )
+    for key in WORLD_GRAPH_KEYS:
+        if key in gsec:
+            raise ScenarioError(f"graph.{key}", f"is not supported: {why}; remove it")
+    if gsec.get("kind") == "proximity":
+        raise ScenarioError("graph.kind", f"('proximity') is not supported: {why}")
+    for k, ob in enumerate(obs_list):
+        for key in ("velocity", "path"):
+            if isinstance(ob, dict) and key in ob:
+                raise ScenarioError(f"obstacles[{k}].{key}", f"is not supported: {why}; remove it")
 
 
 def _sparse_parts(gsec: dict, points: np.ndarray):
@@ -1534,14 +1806,7 @@ def _changes_to_dict(changes: dict) -> dict:
         elif k == "time" and isinstance(v, TimeConfig):
             out["time"] = dict(v.__dict__)
         elif k == "obstacles":
-            out["obstacles"] = [
-                {
-                    "center": o.center.tolist(),
-                    "radius": o.radius,
-                    "detection_radius": o.detection_radius,
-                }
-                for o in v
-            ]
+            out["obstacles"] = [_obstacle_to_dict(o) for o in v]
         else:
             raise FormsimError(
                 k,

@@ -15,6 +15,8 @@ from ..protocols.build import PROTOCOL_OPTIONS
 __all__ = [
     "SCHEMA",
     "GENERATOR_KEYS",
+    "GRAPH_ENTRY_KEYS",
+    "WORLD_GRAPH_KEYS",
     "VELOCITY_GENERATOR_KEYS",
     "TEMPLATE_GENERATOR_KEYS",
     "LOSS_KEYS",
@@ -23,6 +25,22 @@ __all__ = [
     "unknown_key",
     "nesting_depth",
 ]
+
+#: The graph keys of one ``[[graph.switch]]`` entry (besides its ``t``) and of one entry of
+#: ``graph.graphs`` (a periodic schedule): ``[graph]``'s own, but not ``knn``.
+GRAPH_ENTRY_KEYS = {"adjacency": None, "edges": None, "kind": None, "weight": None}
+#: ``[graph]`` keys of a changing world (§11.5-11.6), beside the graph keys.
+WORLD_GRAPH_KEYS = (
+    "switch",
+    "schedule",
+    "period",
+    "graphs",
+    "rate_fail",
+    "rate_recover",
+    "seed",
+    "range",
+    "hysteresis",
+)
 
 # The schema: section -> allowed keys. ``None`` marks a free-form value (checked later).
 SCHEMA: dict[str, Any] = {
@@ -44,6 +62,17 @@ SCHEMA: dict[str, Any] = {
         "knn": None,
         "symmetric": None,
         "weight": None,
+        # §11.5: explicit switches, or a schedule generator (periodic or markov).
+        "switch": [{"t": None, **GRAPH_ENTRY_KEYS}],
+        "schedule": None,
+        "period": None,
+        "graphs": [GRAPH_ENTRY_KEYS],
+        "rate_fail": None,
+        "rate_recover": None,
+        "seed": None,
+        # §11.6: kind = "proximity".
+        "range": None,
+        "hysteresis": None,
     },
     "formation": {
         "distances": None,
@@ -77,6 +106,9 @@ SCHEMA: dict[str, Any] = {
             "center": None,
             "radius": None,
             "detection_radius": None,
+            # §11.7: a moving obstacle (one of the two).
+            "velocity": None,
+            "path": None,
             "count": None,
             "region": None,
             "clearance": None,
