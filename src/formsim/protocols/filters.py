@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..model.obstacles import ObstacleField
+from ..model.world import centers_at, velocities_at
 from .base import Protocol
+from .paper import obstacle_offsets
 
 __all__ = ["saturate", "Saturated", "CBFFilter", "default_d_min"]
 
@@ -120,6 +122,7 @@ class CBFFilter(Protocol):
         self.inner, self.field = nominal, field
         self.margin, self.d_min, self.k0, self.k1 = margin, d_min, k0, k1
         self.u_max, self.mode = u_max, mode
+        self.moving = any(o.moving for o in field.obstacles)
         self.name = nominal.name + "+cbf"
         self.terms = nominal.terms
         self.infeasible = 0
@@ -132,9 +135,10 @@ class CBFFilter(Protocol):
     def lyapunov(self, x, v):
         return self.inner.lyapunov(x, v)
 
-    def barriers(self, x):
-        """Barrier values: obstacles ``(..., n, m)`` and pairs ``(..., n, n)`` (or None)."""
-        rel = x[..., :, None, :] - self.field.centers
+    def barriers(self, x, t=0.0):
+        """Barrier values: obstacles ``(..., n, m)`` and pairs ``(..., n, n)`` (or None);
+        ``t`` (a float or ``(...)``) places moving obstacles (§11.7)."""
+        rel = obstacle_offsets(x, self.field, t, self.moving)
         h_obs = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
         h_pair = None
         if self.d_min > 0:
@@ -145,30 +149,48 @@ class CBFFilter(Protocol):
     def control(self, x, v, t=0.0):
         u_nom = self.inner.control(x, v, t)
         if x.ndim == 2:
-            return self._filter(x, v, u_nom)
+            return self._filter(x, v, u_nom, t)
         flat_x = x.reshape((-1,) + x.shape[-2:])
         flat_v = v.reshape(flat_x.shape)
         flat_u = u_nom.reshape(flat_x.shape)
+        # One time per state: a float for all, or an array of shape x.shape[:-2].
+        flat_t = np.broadcast_to(np.asarray(t, dtype=float), x.shape[:-2]).reshape(-1)
         out = np.stack(
-            [self._filter(a, b, c) for a, b, c in zip(flat_x, flat_v, flat_u, strict=True)]
+            [
+                self._filter(a, b, c, float(tk))
+                for a, b, c, tk in zip(flat_x, flat_v, flat_u, flat_t, strict=True)
+            ]
         )
         return out.reshape(x.shape)
 
-    def constraints(self, x, v):
-        """Rows ``G u <= h`` of the CBF conditions for one state ``(n, d)``."""
+    def constraints(self, x, v, t: float = 0.0):
+        """Rows ``G u <= h`` of the CBF conditions for one state ``(n, d)`` at time ``t``.
+
+        A moving obstacle (docs/equations.md §11.7) enters with its centre ``c = O_k(t)``
+        and velocity ``v_c``: ``h = |x_i - c|² - (r + margin)²``, ``ḣ = 2 rel·(v_i - v_c)``
+        and ``ḧ = 2|v_i - v_c|² + 2 rel·u_i`` (``a_c = 0``: the motion is piecewise
+        linear), so the row's constant is ``2|v_i - v_c|² + k1 ḣ + k0 h``.
+        """
         n, d = x.shape
         rows, rhs = [], []
-        rel = x[:, None, :] - self.field.centers  # (n, m, d)
-        h = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
-        hdot = 2.0 * (rel * v[:, None, :]).sum(-1)
-        vv = (v * v).sum(-1)
+        if self.moving:
+            rel = x[:, None, :] - centers_at(self.field.obstacles, t)  # (n, m, d)
+            dv = v[:, None, :] - velocities_at(self.field.obstacles, t)  # (n, m, d)
+            h = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
+            hdot = 2.0 * (rel * dv).sum(-1)
+            vv = (dv * dv).sum(-1)  # (n, m): |v_i - v_c|² per obstacle
+        else:
+            rel = x[:, None, :] - self.field.centers  # (n, m, d)
+            h = (rel * rel).sum(-1) - (self.field.radius + self.margin) ** 2
+            hdot = 2.0 * (rel * v[:, None, :]).sum(-1)
+            vv = np.broadcast_to((v * v).sum(-1)[:, None], h.shape)
         for i in range(n):
             for k in range(rel.shape[1]):
                 g = np.zeros(n * d)
-                # 2 rel·u_i >= -2|v_i|² - k1 ḣ - k0 h   <=>   -2 rel·u_i <= ...
+                # 2 rel·u_i >= -2|v_i - v_c|² - k1 ḣ - k0 h   <=>   -2 rel·u_i <= ...
                 g[i * d : (i + 1) * d] = -2.0 * rel[i, k]
                 rows.append(g)
-                rhs.append(2.0 * vv[i] + self.k1 * hdot[i, k] + self.k0 * h[i, k])
+                rhs.append(2.0 * vv[i, k] + self.k1 * hdot[i, k] + self.k0 * h[i, k])
         if self.d_min > 0:
             for i in range(n):
                 for j in range(i + 1, n):
@@ -214,12 +236,12 @@ class CBFFilter(Protocol):
         reach = (u @ faces.T).max(-1, keepdims=True)  # the polytope's gauge times limit
         return u * np.minimum(1.0, limit / np.maximum(reach, np.finfo(float).tiny))
 
-    def _filter(self, x, v, u_nom):
+    def _filter(self, x, v, u_nom, t: float = 0.0):
         import qpsolvers
 
         self.calls += 1
         n, d = x.shape
-        G, h = self.constraints(x, v)
+        G, h = self.constraints(x, v, t)
         Gb, hb = self._bounds(n, d)
         q = u_nom.ravel()
         if (G @ q <= h).all() and (Gb @ q <= hb).all():

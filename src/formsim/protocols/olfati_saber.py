@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..model.obstacles import ObstacleField
+from ..model.world import centers_at
 from .base import Term
 
 __all__ = ["sigma_norm", "sigma_grad", "bump", "phi", "GammaAgent", "OlfatiSaberTerm"]
@@ -125,6 +126,7 @@ class OlfatiSaberTerm(Term):
         self.r_alpha = float(sigma_norm(np.array([self.r]), eps))
         self.d_beta = float(sigma_norm(np.array([beta_ratio * self.d]), eps))
         self.field, self.leader = obstacles, leader
+        self.moving = any(o.moving for o in obstacles.obstacles)
         self.c1 = (c1_alpha, c1_beta, c1_gamma)
         # Olfati-Saber's choice c2 = 2 sqrt(c1) unless given.
         self.c2 = tuple(
@@ -151,19 +153,27 @@ class OlfatiSaberTerm(Term):
         u = self.c1[0] * np.einsum("...ij,...ijk->...ik", w_grad, sigma_grad(dq, self.eps))
         u = u + self.c2[0] * np.einsum("...ij,...ijk->...ik", w_vel, dp)
         if len(self.field):
-            u = u + self._beta(x, v)
+            u = u + self._beta(x, v, t)
         q_r, p_r = self.leader(t)
         q_r, p_r = np.asarray(q_r)[..., None, :], np.asarray(p_r)[..., None, :]
         u = u - self.c1[2] * (x - q_r) / np.sqrt(1.0 + ((x - q_r) ** 2).sum(-1, keepdims=True))
         return u - self.c2[2] * (v - p_r)
 
-    def _beta(self, x, v):
+    def _beta(self, x, v, t=0.0):
+        """The β-agents' terms (eqs. 56-59). A moving obstacle (docs/equations.md §11.7)
+        places its β-agents on its sphere at ``t``, ``q̂ = O_k(t) + μ (q_i - O_k(t))``;
+        their velocity ``p̂ = μ P p_i`` is Olfati-Saber's, for a sphere at rest."""
         f = self.field
-        rel = x[..., :, None, :] - f.centers  # (..., n, m, d)
+        centers = f.centers
+        if self.moving:
+            centers = centers_at(f.obstacles, t)  # (m, d), or t.shape + (m, d)
+            if centers.ndim > 2:
+                centers = centers[..., None, :, :]  # one centre set per state
+        rel = x[..., :, None, :] - centers  # (..., n, m, d)
         dist = np.sqrt((rel * rel).sum(-1, keepdims=True))
         unit = rel / dist
         mu = f.radius[:, None] / dist
-        q_hat = f.centers + mu * rel  # projection on the sphere
+        q_hat = centers + mu * rel  # projection on the sphere
         vv = v[..., :, None, :]
         p_hat = mu * (vv - (unit * vv).sum(-1, keepdims=True) * unit)  # μ P p_i
         dq = q_hat - x[..., :, None, :]

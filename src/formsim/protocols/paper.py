@@ -11,6 +11,7 @@ import numpy as np
 
 from ..model.obstacles import ObstacleField
 from ..model.potentials import Kernel, obstacle_potential, obstacle_potential_ds, velocity_adjust
+from ..model.world import centers_at
 from .base import Protocol, Term
 
 __all__ = [
@@ -19,6 +20,7 @@ __all__ = [
     "ObstacleAvoidanceTerm",
     "ReferenceVelocityTerm",
     "PaperProtocol",
+    "obstacle_offsets",
 ]
 
 
@@ -101,34 +103,55 @@ class VelocityConsensusTerm(Term):
         return -np.einsum("ij,...ijk->...ik", self.adjacency, psi)
 
 
+def obstacle_offsets(x, field: ObstacleField, t=0.0, moving: bool | None = None) -> np.ndarray:
+    """``x_i - O_k(t)``, shape ``(..., n, m, d)``, for positions ``x`` ``(..., n, d)``.
+
+    Still obstacles (``moving`` False, or no obstacle of ``field`` moves): ``x_i - O_k``
+    with the fixed centres, the arithmetic of a fixed world bit for bit. Moving ones
+    (docs/equations.md §11.7): the centres at ``t``, a float or an array of shape ``(...)``
+    (one time per state, as a result's samples).
+    """
+    if moving is None:
+        moving = any(o.moving for o in field.obstacles)
+    if not moving:
+        return x[..., :, None, :] - field.centers
+    c = centers_at(field.obstacles, t)  # (m, d), or t.shape + (m, d)
+    if c.ndim > 2:
+        c = c[..., None, :, :]  # against x[..., :, None, :]: one centre set per state
+    return x[..., :, None, :] - c
+
+
 class ObstacleAvoidanceTerm(Term):
     """Obstacle law ``u_i^o = -Σ_k ∇_{x_i} U_k(x_i)`` (eqs. 13-15), summed over obstacles.
 
     ``∇_{x_i} U_k = -4γ (R_k^2 - r_k^2)(R_k^2 - δ^2)/(δ^2 - r_k^2)^3 (x_i - O_k)``
     for ``r_k < δ <= R_k`` and zero beyond ``R_k``. The paper writes one obstacle;
-    several are summed.
+    several are summed. A moving obstacle (docs/equations.md §11.7) enters with its centre
+    ``O_k(t)``: ``U_k(x_i, t)`` is eq. (14) with ``δ = ||x_i - O_k(t)||``.
     """
 
     name = "obstacle"
 
     def __init__(self, gamma: float, field: ObstacleField):
         self.gamma, self.field = float(gamma), field
+        self.moving = any(o.moving for o in field.obstacles)
 
     def __call__(self, x, v, t=0.0):
         f = self.field
         if len(f) == 0:
             return np.zeros_like(x)
-        diff = x[..., :, None, :] - f.centers  # (..., n, m, d)
+        diff = obstacle_offsets(x, f, t, self.moving)  # (..., n, m, d)
         q = np.einsum("...k,...k->...", diff, diff)
         coef = 2.0 * obstacle_potential_ds(q, f.radius, f.detection_radius, self.gamma)
         return -np.einsum("...im,...imk->...ik", coef, diff)
 
-    def potential(self, x):
-        """``Σ_i Σ_k U_k(x_i)``, the third term of eq. (17)."""
+    def potential(self, x, t=0.0):
+        """``Σ_i Σ_k U_k(x_i, t)``, the third term of eq. (17) (``t`` matters only for
+        moving obstacles, §11.7)."""
         f = self.field
         if len(f) == 0:
             return np.zeros(x.shape[:-2])
-        diff = x[..., :, None, :] - f.centers
+        diff = obstacle_offsets(x, f, t, self.moving)
         q = np.einsum("...k,...k->...", diff, diff)
         u = obstacle_potential(q, f.radius, f.detection_radius, self.gamma)
         return u.sum(axis=(-1, -2))
@@ -241,10 +264,11 @@ class PaperProtocol(Protocol):
         terms = (formation, velocity, obstacle)
         self.terms = terms + ((reference,) if reference is not None else ())
 
-    def lyapunov(self, x, v):
-        """``V(x, v)`` of eq. (17), shape ``(...)`` for states ``(..., n, d)``."""
+    def lyapunov(self, x, v, t=0.0):
+        """``V(x, v)`` of eq. (17), shape ``(...)`` for states ``(..., n, d)``; ``t`` (a
+        float or ``(...)``) places moving obstacles (§11.7) and is not read otherwise."""
         kinetic = 0.5 * np.einsum("...ik,...ik->...", v, v)
-        return kinetic + self.formation.potential(x) + self.obstacle.potential(x)
+        return kinetic + self.formation.potential(x) + self.obstacle.potential(x, t)
 
     def lyapunov_rate(self, x, v, t=0.0):
         """``dV/dt`` along the closed loop from docs/equations.md §9: ``Σ_i v_i · (u_i^v + u_i^r)``.
