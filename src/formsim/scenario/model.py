@@ -835,6 +835,8 @@ def _world_from_dict(
     one warning says so if the union of the schedule's graphs has no spanning tree.
     """
     schedule = _string(gsec, "schedule", "graph", choices=SCHEDULES) if "schedule" in gsec else None
+    if "kind" in gsec:  # a misspelt kind is named as such, before the keys that need one
+        _string(gsec, "kind", "graph", choices=KINDS + ("proximity",))
     proximity = gsec.get("kind") == "proximity"
     owners = {
         "period": "periodic",
