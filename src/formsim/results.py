@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .model.world import GraphLog
 
 __all__ = ["Result", "BatchResult", "EventInfo"]
 
@@ -65,6 +69,12 @@ class Result:
     network : dict or None
         What the network did (§11.1-11.4): :func:`formsim.metrics_network.network_report`
         of the run's plan; None for a run without a network or actuator noise.
+    world_log : GraphLog or None
+        The graph the run used over time (§11.5-11.6,
+        :class:`formsim.model.world.GraphLog`); None for a fixed graph.
+    world : dict or None
+        What that graph did: :func:`formsim.metrics_world.world_report` of
+        ``world_log``; None for a fixed graph.
     """
 
     scenario: object
@@ -81,6 +91,8 @@ class Result:
     stats: dict = field(default_factory=dict)
     u_nominal: np.ndarray | None = None
     network: dict | None = None
+    world_log: GraphLog | None = None
+    world: dict | None = None
 
     @property
     def ok(self) -> bool:

@@ -101,6 +101,28 @@ def network_line(report: dict) -> str:
     return "; ".join(parts)
 
 
+def world_line(report: dict) -> str:
+    """One line of :func:`formsim.metrics_world.world_report`: the graph changes, the
+    share of time with a spanning tree, the joint-connectivity windows, the proximity
+    link changes."""
+    frac = report["spanning_tree"]["fraction"]
+    share = "n/a" if frac is None else f"{100 * frac:.3g}% of the time"
+    joint = report["joint"]
+    parts = [
+        f"{report['changes']:,} changes",
+        f"spanning tree {share}",
+        f"{joint['count']:,} joint windows"
+        + ("" if joint["max_length"] is None else f" (longest {joint['max_length']:.4g} s)"),
+    ]
+    if joint["tail_disconnected"]:
+        tail = joint["tail"]
+        parts.append(f"not jointly connected after {tail['start']:.4g} s")
+    p = report["proximity"]
+    if p["events"]:
+        parts.append(f"{p['on']:,} link-on, {p['off']:,} link-off events")
+    return ", ".join(parts)
+
+
 def run_one(
     sc,
     out: Path,
@@ -147,6 +169,8 @@ def run_one(
         echo(f"  claims                {claims}")
         if getattr(result, "network", None) is not None:
             echo(f"  network               {network_line(result.network)}")
+        if getattr(result, "world", None) is not None:
+            echo(f"  graph                 {world_line(result.world)}")
         st = result.stats
         note = {
             "compiled": " (includes compiling the numba kernels: a first run)",

@@ -21,7 +21,14 @@ from matplotlib.patches import Circle
 
 from ..checks import integer
 from ..errors import FormsimError
-from .plotting import _LEGEND_MAX, agent_colors, agent_labels, formation_edges, missing_glyphs
+from .plotting import (
+    _LEGEND_MAX,
+    agent_colors,
+    agent_labels,
+    formation_edges,
+    missing_glyphs,
+    obstacle_track,
+)
 
 __all__ = ["save_animation", "check_animation_options"]
 
@@ -134,8 +141,13 @@ def save_animation(
         frames = np.array([0, t.size - 1])
 
     pts = [p.reshape(-1, 2)]
+    box = np.array([[-1.0, -1.0], [1.0, 1.0]])
     for ob in sc.obstacles:
-        pts.append(_planar(ob.center) + ob.detection_radius * np.array([[-1.0, -1.0], [1.0, 1.0]]))
+        if ob.moving:  # every place it is drawn: its track's knots bound them
+            track = _planar(obstacle_track(ob, float(t[0]), float(t[-1]))[1])
+            pts += [c + ob.detection_radius * box for c in track]
+        else:
+            pts.append(_planar(ob.center) + ob.detection_radius * box)
     pts = np.concatenate(pts)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     pad = 0.05 * max(float((hi - lo).max()), 1.0)
@@ -150,14 +162,19 @@ def save_animation(
     fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
     ax = fig.add_subplot()
     colors = agent_colors(n)
+    # still obstacles go into the background image; moving ones (§11.7) are redrawn
+    # at each frame's time: (obstacle, body, zone)
+    movers = []
     for ob in sc.obstacles:
         c = _planar(ob.center)
-        ax.add_patch(Circle(c, ob.radius, facecolor="0.55", edgecolor="0.25", zorder=1))
-        ax.add_patch(
-            Circle(
-                c, ob.detection_radius, facecolor="none", edgecolor="0.25", linestyle="--", zorder=1
-            )
+        body = Circle(c, ob.radius, facecolor="0.55", edgecolor="0.25", zorder=1)
+        zone = Circle(
+            c, ob.detection_radius, facecolor="none", edgecolor="0.25", linestyle="--", zorder=1
         )
+        ax.add_patch(body)
+        ax.add_patch(zone)
+        if ob.moving:
+            movers.append((ob, body, zone))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal", adjustable="box")
@@ -234,7 +251,7 @@ def save_animation(
     # Draw everything that does not move once, into a background image; each frame
     # then draws only the image, the trails, dots, edges and time stamp (text layout
     # of ticks and legend made frames 5x slower).
-    moving = [*trails, links, dots, stamp, mark]
+    moving = [*trails, links, dots, stamp, mark, *(a for _, *pair in movers for a in pair)]
     for artist in moving:
         artist.set_visible(False)
     canvas = FigureCanvasAgg(fig)
@@ -243,14 +260,19 @@ def save_animation(
         fig.set_layout_engine(None)  # None, not "none": a placeholder engine redraws per save
         canvas.draw()
     background = np.asarray(canvas.buffer_rgba()).copy()
-    static = [*ax.patches, ax.title, *([ax.legend_] if ax.legend_ is not None else [])]
+    drawn = {id(a) for _, *pair in movers for a in pair}
+    static = [
+        *(a for a in ax.patches if id(a) not in drawn),
+        ax.title,
+        *([ax.legend_] if ax.legend_ is not None else []),
+    ]
     for artist in static:
         artist.set_visible(False)
     ax.set_axis_off()
     fig.figimage(background, zorder=-1, origin="upper")
     for artist in moving:
         artist.set_visible(True)
-    moving = (trails, links, dots, stamp, mark)
+    moving = (trails, links, dots, stamp, mark, movers)
     # Trails through at most ~1000 samples: long runs (8000 samples) drew 8x slower.
     trail_idx = np.unique(np.linspace(0, t.size - 1, min(t.size, 1000)).round().astype(int))
     writer = PillowWriter(fps=int(fps))
@@ -269,10 +291,14 @@ def save_animation(
 
 
 def _write_frames(writer, fig, tmp, dpi, frames, trail_idx, trail, t, p, ev, n, result, moving):
-    trails, links, dots, stamp, mark = moving
+    trails, links, dots, stamp, mark, movers = moving
     edges = formation_edges(result.scenario.formation.distances)
     with writer.saving(fig, str(tmp), dpi):
         for k in frames:
+            for ob, body, zone in movers:  # where the obstacle is at this frame's time
+                c = _planar(ob.center_at(t[k]))
+                body.set_center(c)
+                zone.set_center(c)
             past = trail_idx[trail_idx < k]
             if trail is not None:
                 past = past[t[past] >= t[k] - trail]

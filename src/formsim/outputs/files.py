@@ -19,11 +19,13 @@ from .atomic import FreshDir, atomic_write
 __all__ = [
     "summary_dict",
     "network_summary",
+    "world_summary",
     "write_run",
     "write_run_into",
     "SUMMARY_KEYS",
     "RUN_OUTPUTS",
     "NETWORK_LINKS_MAX",
+    "WORLD_WINDOWS_MAX",
 ]
 
 RUN_OUTPUTS = (
@@ -73,6 +75,24 @@ def network_summary(report: dict, n: int) -> dict:
     return block
 
 
+#: ``summary.json``'s ``world`` block lists at most this many joint-connectivity windows
+#: (the first ones; ``world.joint.windows_listed`` says how many, ``count`` how many in all).
+WORLD_WINDOWS_MAX = 200
+
+
+def world_summary(report: dict) -> dict:
+    """``summary.json``'s ``world`` block: the report of
+    :func:`formsim.metrics_world.world_report` without its ``series`` and
+    ``events_series`` (data for ``world.png``), and with at most
+    :data:`WORLD_WINDOWS_MAX` windows (a summary, not the data)."""
+    block = {k: v for k, v in report.items() if k not in ("series", "events_series")}
+    joint = dict(block["joint"])
+    joint["windows"] = joint["windows"][:WORLD_WINDOWS_MAX]
+    joint["windows_listed"] = len(joint["windows"])
+    block["joint"] = joint
+    return block
+
+
 #: ``summary.json``'s ``final`` for a scenario stored sparsely: where the final state is.
 FINAL_POINTER = {"file": "trajectory.npz", "x": "x_final", "v": "v_final"}
 
@@ -108,6 +128,8 @@ def summary_dict(result: Result) -> dict:
     }
     if getattr(result, "network", None) is not None:
         out["network"] = network_summary(result.network, sc.n)
+    if getattr(result, "world", None) is not None:
+        out["world"] = world_summary(result.world)
     return out
 
 
@@ -245,6 +267,10 @@ def write_run_into(
         from .network_figures import save_network_figure
 
         written.append(save_network_figure(result, out))
+    if plots and getattr(result, "world", None) is not None:
+        from .world_figures import save_world_figure
+
+        written.append(save_world_figure(result, out))
     if animate:
         from .animation import save_animation
 

@@ -522,26 +522,100 @@ def _snapshot_indices(t: np.ndarray, snapshots) -> np.ndarray:
     return np.unique(np.clip(np.searchsorted(t, times), 0, t.size - 1))
 
 
-def _draw_obstacles_2d(ax, result, dims) -> list:
+def obstacle_track(ob, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+    """A moving obstacle's centre over ``[t0, t1]`` (s), exactly: its path is piecewise
+    linear in t (docs/equations.md §11.7), so the ends and the knots between them suffice.
+
+    Returns
+    -------
+    times : ndarray, shape (K,)
+        Seconds, increasing: ``t0``, the knots in ``(t0, t1)``, ``t1``.
+    centers : ndarray, shape (K, d)
+        ``ob.center_at(times)``, in metres.
+    """
+    knots = ob.knots()[0]
+    inner = knots[(knots > t0) & (knots < t1)]
+    times = np.unique(np.concatenate([[t0], inner, [t1]]))
+    return times, ob.center_at(times).reshape(times.size, -1)
+
+
+def _obstacle_reach(ob, t: np.ndarray) -> np.ndarray:
+    """The centres ``(K, d)`` that bound where an obstacle is drawn over the times ``t``:
+    its centre if still, else its track's knots (the extremes of a piecewise-linear
+    path are among them)."""
+    if not ob.moving:
+        return ob.center[None]
+    return obstacle_track(ob, float(t[0]), float(t[-1]))[1]
+
+
+def _obstacle_circles(ax, c, ob, *, faint: bool = False) -> list:
+    """An obstacle's body (``r``, filled) and detection zone (``R``, dashed) at ``c``;
+    ``faint``: where a moving one was at the start."""
+    alpha = 0.9 if not faint else 0.22
+    body = Circle(
+        c, ob.radius, facecolor="0.55", edgecolor="0.25", linewidth=1.0, alpha=alpha, zorder=1
+    )
+    zone = Circle(
+        c,
+        ob.detection_radius,
+        facecolor="none",
+        edgecolor="0.25",
+        linestyle="--",
+        linewidth=1.0,
+        alpha=1.0 if not faint else 0.3,
+        zorder=1,
+    )
+    ax.add_patch(body)
+    ax.add_patch(zone)
+    return [body, zone]
+
+
+def _draw_obstacles_2d(ax, result, dims, t_span=None, snap_times=(), snap_shades=()) -> list:
+    """The obstacles in the plane ``dims``. A still one at its centre; a moving one
+    (§11.7) where it is at the end ``t_span[1]`` (solid), at the start ``t_span[0]``
+    (faint), its path between (dashed), and its body outlined at each of ``snap_times``
+    in the shade of that formation snapshot."""
     patches = []
+    dims = list(dims)
     for ob in result.scenario.obstacles:
-        c = ob.center[list(dims)]
-        body = Circle(
-            c, ob.radius, facecolor="0.55", edgecolor="0.25", linewidth=1.0, alpha=0.9, zorder=1
-        )
-        zone = Circle(
-            c,
-            ob.detection_radius,
-            facecolor="none",
-            edgecolor="0.25",
-            linestyle="--",
-            linewidth=1.0,
-            zorder=1,
-        )
-        ax.add_patch(body)
-        ax.add_patch(zone)
-        patches += [body, zone]
+        if not ob.moving:
+            patches += _obstacle_circles(ax, ob.center[dims], ob)
+            continue
+        t0, t1 = t_span
+        times, track = obstacle_track(ob, t0, t1)
+        ax.plot(track[:, dims[0]], track[:, dims[1]], color="0.25", ls=(0, (6, 3)), lw=1.3)
+        patches += _obstacle_circles(ax, track[0, dims], ob, faint=True)
+        for ts, shade in zip(snap_times, snap_shades, strict=True):
+            if t0 < ts < t1:
+                ring = Circle(
+                    ob.center_at(ts)[dims],
+                    ob.radius,
+                    facecolor="none",
+                    edgecolor=shade,
+                    linewidth=1.0,
+                    zorder=1,
+                )
+                ax.add_patch(ring)
+                patches.append(ring)
+        patches += _obstacle_circles(ax, track[-1, dims], ob)
     return patches
+
+
+def _moving_handles(result, t_span) -> list:
+    """Legend entries for the moving obstacles' start and path (none when all are still)."""
+    if not any(ob.moving for ob in result.scenario.obstacles):
+        return []
+    return [
+        Circle(
+            (0, 0),
+            1,
+            facecolor="0.55",
+            edgecolor="0.25",
+            alpha=0.22,
+            label=f"moving obstacle at t = {t_span[0]:.3g} s\n(solid: at t = {t_span[1]:.3g} s)",
+        ),
+        Line2D([], [], color="0.25", linestyle=(0, (6, 3)), lw=1.3, label="obstacle path (centre)"),
+    ]
 
 
 def _draw_plane(ax, result, dims, snapshots) -> list:
@@ -553,18 +627,22 @@ def _draw_plane(ax, result, dims, snapshots) -> list:
     lw = _line_width(n)
     p = x[:, :, list(dims)]
     handles = []
+    edges = formation_edges(sc.formation.distances)
+    snaps = _snapshot_indices(result.t, snapshots)
+    shades = [str(0.78 - 0.6 * rank / max(len(snaps) - 1, 1)) for rank in range(len(snaps))]
     if sc.obstacles:
-        _draw_obstacles_2d(ax, result, dims)
+        span = (float(t[0]), float(t[-1]))
+        # moving obstacles: solid where they are at the end, as the agents' end markers
+        snap_t = [float(result.t[s]) for s in snaps] if len(edges) else []
+        _draw_obstacles_2d(ax, result, dims, span, snap_t, shades[: len(snap_t)])
         handles += [
             Circle((0, 0), 1, facecolor="0.55", edgecolor="0.25", label="obstacle (radius r)"),
             Line2D([], [], color="0.25", linestyle="--", label="detection radius R"),
         ]
-    edges = formation_edges(sc.formation.distances)
-    snaps = _snapshot_indices(result.t, snapshots)
+        handles += _moving_handles(result, span)
     if len(edges):
         # Later snapshots are darker; the legend names their times (text labels collide).
-        for rank, s in enumerate(snaps):
-            shade = str(0.78 - 0.6 * rank / max(len(snaps) - 1, 1))
+        for s, shade in zip(snaps, shades, strict=True):
             ax.add_collection(LineCollection(p[s][edges], colors=shade, linewidths=1.0, zorder=2))
             handles.append(
                 Line2D([], [], color=shade, label=f"formation at t = {result.t[s]:.3g} s")
@@ -650,6 +728,16 @@ def _draw_3d(ax, result) -> None:
     sphere = np.stack([np.cos(uu) * np.sin(vv), np.sin(uu) * np.sin(vv), np.cos(vv)])
     for ob in sc.obstacles:
         c = ob.center[:, None, None]
+        if ob.moving:  # at the end (below, solid), at the start (faint), the path between
+            _, track = obstacle_track(ob, float(t[0]), float(t[-1]))
+            ax.plot(*track[:, :3].T, color="0.25", linestyle=(0, (6, 3)), linewidth=1.3)
+            ax.plot_surface(
+                *(track[0, :3, None, None] + ob.radius * sphere),
+                color="0.55",
+                alpha=0.2,
+                linewidth=0,
+            )
+            c = track[-1, :, None, None]
         body = c + ob.radius * sphere
         zone = c + ob.detection_radius * sphere
         ax.plot_surface(*body, color="0.55", alpha=0.8, linewidth=0)
@@ -674,7 +762,8 @@ def _draw_3d(ax, result) -> None:
     # Equal scale on all three axes over everything drawn, obstacles included.
     pts = [x.reshape(-1, 3)]
     for ob in sc.obstacles:
-        pts.append(ob.center + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
+        for c in _obstacle_reach(ob, t):
+            pts.append(c + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
     pts = np.concatenate(pts)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     # Each axis spans its own data (a cube on the longest span left a flight along x
@@ -698,6 +787,13 @@ def _paths_1d(result, ax, owned, fig):
     colors = agent_colors(n)
     idx = _stride(t.size)
     for ob in result.scenario.obstacles:
+        if ob.moving:  # x against t: the obstacle is a band that moves with t
+            tt = np.union1d(t, obstacle_track(ob, float(t[0]), float(t[-1]))[0])
+            c = ob.center_at(tt)[:, 0]
+            ax.fill_between(tt, c - ob.radius, c + ob.radius, color="0.55", alpha=0.9, lw=0)
+            for s in (-1, 1):
+                ax.plot(tt, c + s * ob.detection_radius, color="0.25", linestyle="--", lw=1)
+            continue
         c = float(ob.center[0])
         ax.axhspan(c - ob.radius, c + ob.radius, color="0.55", alpha=0.9, zorder=1)
         for s in (-1, 1):
@@ -722,11 +818,11 @@ _VIEWS = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
 
 def _plane_figsize(result, dims) -> tuple[float, float]:
     """A figure shaped like the data (equal aspect), so neither axis is mostly empty."""
-    _, x = _with_event(result, "x")
+    t, x = _with_event(result, "x")
     pts = [x[:, :, list(dims)].reshape(-1, 2)]
     for ob in result.scenario.obstacles:
-        c = ob.center[list(dims)]
-        pts.append(c + ob.detection_radius * np.array([[-1.0, -1.0], [1.0, 1.0]]))
+        for c in _obstacle_reach(ob, t):
+            pts.append(c[list(dims)] + ob.detection_radius * np.array([[-1.0, -1.0], [1.0, 1.0]]))
     span = np.ptp(np.concatenate(pts), axis=0)
     ratio = float(span[1] / span[0]) if span[0] > 0 else 1.0
     width = 6.5  # of the axes; the legend takes ~3 in more on the right
@@ -735,10 +831,11 @@ def _plane_figsize(result, dims) -> tuple[float, float]:
 
 def _all_figsize(result) -> tuple[float, float]:
     """The 3-D view and two projections: as tall as the flatter projection needs."""
-    _, x = _with_event(result, "x")
+    t, x = _with_event(result, "x")
     pts = [x.reshape(-1, x.shape[-1])[:, :3]]
     for ob in result.scenario.obstacles:
-        pts.append(ob.center[:3] + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
+        for c in _obstacle_reach(ob, t):
+            pts.append(c[:3] + ob.detection_radius * np.array([[-1.0] * 3, [1.0] * 3]))
     span = np.maximum(np.ptp(np.concatenate(pts), axis=0), 1e-9)
     ratio = max(span[1] / span[0], span[2] / span[0])
     n = result.scenario.n
