@@ -8,9 +8,12 @@ trajectory. Conventions as :class:`~formsim.model.graph.Graph`: ``a_ij > 0`` mea
 when some agent (a root) reaches every agent along directed links
 (:attr:`Graph.has_spanning_tree <formsim.model.graph.Graph.has_spanning_tree>`).
 
-The graph is constant between changes, so every time fraction and time mean is an exact
-sum over the intervals; an interval of zero length (two changes at one instant) holds at
-no time and counts nowhere but in :data:`changes`.
+The report is about the graph as a function of time, ``A(t)`` on ``[0, t_end)``: the
+log's entries are read as **effective intervals** (:func:`effective_intervals`): an entry
+of zero length (two entries at one instant, or one at ``t_end``) holds at no time and is
+dropped, and consecutive entries with the same adjacency (weights included, the diagonal
+ignored) are one interval. A *graph change* is a boundary between effective intervals.
+The graph is constant on each, so every time fraction and time mean is an exact sum.
 
 **Joint connectivity.** Switching and proximity graphs need not have a spanning tree at
 each instant; consensus results ask instead that the union of the graphs over bounded
@@ -30,7 +33,7 @@ import numpy as np
 from .model.graph import Graph
 from .model.world import GraphLog
 
-__all__ = ["world_report", "intervals", "spanning_tree", "joint_windows"]
+__all__ = ["world_report", "effective_intervals", "spanning_tree", "joint_windows"]
 
 
 def spanning_tree(adjacency) -> bool:
@@ -69,36 +72,42 @@ def _check(log: GraphLog, n: int) -> tuple[np.ndarray, np.ndarray, float]:
     return times, adj, t_end
 
 
-def intervals(log: GraphLog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The log's intervals within ``[0, t_end]``.
+def effective_intervals(log: GraphLog, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The graph of ``log`` as a function of time on ``[0, t_end)`` (module docstring).
 
     Returns
     -------
     start, end : ndarray, shape (K,)
-        ``adjacency[k]`` holds on ``[start[k], end[k])`` (s), clipped to ``[0, t_end]``
-        (length 0 for a graph that never held there).
-    index : ndarray of int, shape (K,)
-        The entries of ``log.adjacency`` (those that start at or before ``t_end``).
+        Interval ``k`` is ``[start[k], end[k])`` (s); ``end[k] = start[k+1]``, the last
+        ``end`` is ``t_end``; every length is positive, except for ``t_end = 0``: then one
+        interval ``[0, 0)`` holds the graph in force at 0.
+    adjacency : ndarray, shape (K, n, n)
+        The graph on each, with a zero diagonal; consecutive ones differ.
     """
-    times = np.asarray(log.times, dtype=float).ravel()
-    t_end = float(log.t_end)
-    keep = np.flatnonzero(times <= t_end)
-    if keep.size == 0:
-        keep = np.array([0])
-    start = np.clip(times[keep], 0.0, t_end)
+    times, adj, t_end = _check(log, n)
+    upto = times <= t_end  # entries after the run's end never held
+    start = np.clip(times[upto], 0.0, t_end)
+    a = adj[upto].copy()
+    a[:, np.arange(n), np.arange(n)] = 0.0  # a self-loop is no link (Graph refuses one)
     end = np.append(start[1:], t_end)
-    return start, end, keep
+    held = end > start
+    if not held.any():  # t_end = 0: the graph in force at 0, for no time
+        return np.zeros(1), np.zeros(1), a[-1:]
+    start, a = start[held], a[held]
+    new = np.ones(start.size, dtype=bool)
+    new[1:] = np.any(a[1:] != a[:-1], axis=(1, 2))
+    start, a = start[new], a[new]
+    return start, np.append(start[1:], t_end), a
 
 
-def joint_windows(start, held, links) -> tuple[list[tuple[float, float]], float]:
+def joint_windows(start: np.ndarray, links: np.ndarray) -> tuple[list[tuple[float, float]], int]:
     """The greedy joint-connectivity windows (module docstring).
 
     Parameters
     ----------
     start : ndarray, shape (K,)
-        The intervals' starts (s), non-decreasing; interval ``k`` ends at ``start[k+1]``.
-    held : ndarray of bool, shape (K,)
-        Whether interval ``k`` has a positive length (only those enter a union).
+        The effective intervals' starts (s), increasing: each ``start[k]``, ``k >= 1``,
+        is a graph change.
     links : ndarray of bool, shape (K, n, n)
         The graph of each interval.
 
@@ -106,21 +115,20 @@ def joint_windows(start, held, links) -> tuple[list[tuple[float, float]], float]
     -------
     windows : list of (float, float)
         ``[(t_a, t_b), ...]``, s.
-    tail_start : float
-        Where the tail after the last window starts (s).
+    tail : int
+        The first interval of the tail after the last window.
     """
     windows = []
     lo = 0
     union = np.zeros(links.shape[1:], dtype=bool)
     for k in range(1, len(start)):
-        if held[k - 1]:
-            union |= links[k - 1]
+        union |= links[k - 1]
         # a change at start[k]: does the union over [start[lo], start[k]) have a tree?
-        if start[k] > start[lo] and spanning_tree(union):
+        if spanning_tree(union):
             windows.append((float(start[lo]), float(start[k])))
             lo = k
             union = np.zeros_like(union)
-    return windows, float(start[lo])
+    return windows, lo
 
 
 def world_report(log: GraphLog, n: int) -> dict:
@@ -145,16 +153,17 @@ def world_report(log: GraphLog, n: int) -> dict:
         ``t_end``, ``n``
             The time reported on (s) and the agents.
         ``changes``
-            The graph changes in ``(0, t_end]``: entries of the log whose adjacency
-            differs from the one before.
+            The graph changes in ``(0, t_end)``: boundaries between effective intervals
+            (:func:`effective_intervals`).
         ``links``
-            Directed links: ``min``, ``max``, ``mean`` over the graphs that held for a
-            positive time (each counted once), ``time_mean`` (weighted by how long each
-            held; None when ``t_end = 0``), ``initial`` (at 0) and ``final`` (at
-            ``t_end``).
+            Directed links: ``min``, ``max``, ``mean`` over the effective intervals
+            (each counted once), ``time_mean`` (weighted by their lengths; None when
+            ``t_end = 0``), ``initial`` (the first interval's) and ``final`` (the last
+            one's: the graph the run ended on).
         ``spanning_tree``
             ``fraction`` of ``[0, t_end]`` with a spanning tree (None when ``t_end =
-            0``), ``time`` (s), ``initial``, ``final`` (bools, at 0 and at ``t_end``).
+            0``), ``time`` (s), ``initial``, ``final`` (bools, of the first and the last
+            interval).
         ``proximity``
             The link changes by ``t_end`` of a proximity graph: ``events``, ``on``,
             ``off`` (0 for a switching graph; each counts an undirected pair, both
@@ -162,36 +171,23 @@ def world_report(log: GraphLog, n: int) -> dict:
         ``joint``
             ``windows``: ``[[t_a, t_b], ...]`` (s); ``count``; ``max_length`` (s, None
             without windows); ``tail``: ``{"start", "end", "jointly_connected"}``, what
-            follows the last window (``jointly_connected`` None when it is empty);
-            ``tail_disconnected``: the tail is not empty and its union has no spanning
-            tree.
+            follows the last window, never empty but for ``t_end = 0``
+            (``jointly_connected`` None then); ``tail_disconnected``: its union has no
+            spanning tree.
         ``series``
-            For the figure: ``t`` (each interval's start, s), ``links`` (ints) and
-            ``spanning_tree`` (bools) per interval, ``t_end``.
+            For the figure: ``t`` (each effective interval's start, s), ``links``
+            (ints) and ``spanning_tree`` (bools) per interval, ``t_end``.
         ``events_series``
             For the figure: ``t`` (s) and ``on`` (bools) of the proximity link changes.
     """
-    times, adj, t_end = _check(log, n)
-    start, end, index = intervals(log)
+    start, end, adj = effective_intervals(log, n)
+    t_end = float(log.t_end)
     length = end - start
-    held = length > 0
-    a = adj[index] > 0
-    off = ~np.eye(n, dtype=bool)
-    a &= off  # the diagonal is no link
+    a = adj > 0
     links = a.sum(axis=(1, 2)).astype(np.int64)
     trees = np.array([spanning_tree(m) for m in a], dtype=bool)
-    kept = adj[index]
-    changes = int(sum(not np.array_equal(kept[k], kept[k - 1]) for k in range(1, len(kept))))
-    lk = links[held] if held.any() else links[:1]  # t_end = 0: the graph at 0
-    first = int(np.flatnonzero(held)[0]) if held.any() else 0
-
-    windows, tail_start = joint_windows(start, held, a)
-    tail_idx = np.flatnonzero((start >= tail_start) & held)
-    if tail_idx.size:
-        tail_union = a[tail_idx].any(axis=0)
-        tail_ok = spanning_tree(tail_union)
-    else:
-        tail_ok = None
+    windows, tail = joint_windows(start, a)
+    tail_ok = spanning_tree(a[tail:].any(axis=0)) if t_end > start[tail] else None
     ev = np.asarray(log.events, dtype=float).reshape(-1, 4)
     ev = ev[ev[:, 0] <= t_end]
     on = ev[:, 3] != 0
@@ -199,19 +195,19 @@ def world_report(log: GraphLog, n: int) -> dict:
     return {
         "t_end": t_end,
         "n": int(n),
-        "changes": changes,
+        "changes": int(start.size - 1),
         "links": {
-            "min": int(lk.min()),
-            "max": int(lk.max()),
-            "mean": float(lk.mean()),
+            "min": int(links.min()),
+            "max": int(links.max()),
+            "mean": float(links.mean()),
             "time_mean": float((links * length).sum() / t_end) if t_end > 0 else None,
-            "initial": int(links[first]),
+            "initial": int(links[0]),
             "final": int(links[-1]),
         },
         "spanning_tree": {
             "fraction": float((length * trees).sum() / t_end) if t_end > 0 else None,
             "time": float((length * trees).sum()),
-            "initial": bool(trees[first]),
+            "initial": bool(trees[0]),
             "final": bool(trees[-1]),
         },
         "proximity": {
@@ -223,7 +219,7 @@ def world_report(log: GraphLog, n: int) -> dict:
             "windows": [[s, b] for s, b in windows],
             "count": len(windows),
             "max_length": float(max(span)) if span else None,
-            "tail": {"start": tail_start, "end": t_end, "jointly_connected": tail_ok},
+            "tail": {"start": float(start[tail]), "end": t_end, "jointly_connected": tail_ok},
             "tail_disconnected": tail_ok is False,
         },
         "series": {

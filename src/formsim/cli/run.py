@@ -111,7 +111,7 @@ def world_line(report: dict) -> str:
     parts = [
         f"{report['changes']:,} changes",
         f"spanning tree {share}",
-        f"{joint['count']:,} joint windows"
+        f"{joint['count']:,} joint window{'' if joint['count'] == 1 else 's'}"
         + ("" if joint["max_length"] is None else f" (longest {joint['max_length']:.4g} s)"),
     ]
     if joint["tail_disconnected"]:

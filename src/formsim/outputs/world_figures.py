@@ -49,11 +49,20 @@ def _runs(t: np.ndarray, t_end: float, flag: np.ndarray) -> list[tuple[float, fl
 
 
 def _links_panel(ax, report: dict) -> None:
+    from matplotlib.ticker import MaxNLocator
+
     s = report["series"]
     t, t_end = np.asarray(s["t"], dtype=float), float(s["t_end"])
     links = np.asarray(s["links"], dtype=float)
     # a step plot held to t_end: each value on [t_k, t_{k+1})
-    ax.step(np.append(t, t_end), np.append(links, links[-1]), where="post", color=_BLUE, lw=1.3)
+    ax.step(
+        np.append(t, t_end),
+        np.append(links, links[-1]),
+        where="post",
+        color=_BLUE,
+        lw=1.3,
+        zorder=3,
+    )
     lk = report["links"]
     if lk["time_mean"] is not None:
         ax.axhline(
@@ -64,8 +73,10 @@ def _links_panel(ax, report: dict) -> None:
             label=f"time mean {lk['time_mean']:.3g} (min {lk['min']}, max {lk['max']})",
         )
     n = report["n"]
-    ax.set_ylim(-0.05 * max(n * (n - 1), 1), max(n * (n - 1), 1) * 1.12)
+    top = max(lk["max"], 1)  # not n(n-1): a sparse graph of many agents would be a flat line
+    ax.set_ylim(-0.08 * top, 1.15 * top)  # the ticks of link changes fit above and below
     ax.set_ylabel("directed links")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ev = report["events_series"]
     if ev["t"]:
         et, on = np.asarray(ev["t"]), np.asarray(ev["on"], dtype=bool)
@@ -73,7 +84,8 @@ def _links_panel(ax, report: dict) -> None:
         ax.vlines(et[on], 0.93, 1.0, transform=tr, color=_GREEN, lw=0.9, label="link on")
         ax.vlines(et[~on], 0.0, 0.07, transform=tr, color=_VERMILLION, lw=0.9, label="link off")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="small", loc="center right", framealpha=0.9)
+    if ax.get_legend_handles_labels()[0]:  # none for a run of zero length without events
+        ax.legend(fontsize="small", loc="center right", framealpha=0.9)
     p = report["proximity"]
     extra = f"; {p['on']} link-on, {p['off']} link-off events" if p["events"] else ""
     ax.set_title(f"(a) directed links (of n(n-1) = {n * (n - 1)}){extra}", fontsize="medium")
@@ -131,7 +143,9 @@ def _connectivity_panel(ax, report: dict) -> None:
     top = joint["max_length"]
     longest = "" if top is None else f", longest {top:.3g} s"
     ax.set_title(
-        f"(b) spanning tree {share}; {joint['count']} joint windows{longest}", fontsize="medium"
+        f"(b) spanning tree {share}; {joint['count']} joint window"
+        f"{'' if joint['count'] == 1 else 's'}{longest}",
+        fontsize="medium",
     )
 
 
