@@ -40,9 +40,13 @@ def spanning_tree(adjacency) -> bool:
     """Whether the graph ``adjacency`` ``(n, n)`` has a directed spanning tree (the rule of
     :attr:`formsim.model.graph.Graph.has_spanning_tree`: one source component in the
     condensation)."""
-    a = (np.asarray(adjacency) > 0).astype(float)
-    np.fill_diagonal(a, 0.0)  # a self-loop reaches no one else; Graph refuses one
-    return Graph(a, warn=False).has_spanning_tree
+    a = np.asarray(adjacency) > 0
+    np.fill_diagonal(a, False)  # a self-loop reaches no one else; Graph refuses one
+    # two agents that receive from no one would both have to be roots: no tree (a cheap
+    # test that settles most sparse graphs and the first unions of a window)
+    if np.count_nonzero(~a.any(axis=1)) > 1:
+        return False
+    return Graph(a.astype(float), warn=False).has_spanning_tree
 
 
 def _check(log: GraphLog, n: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -100,7 +104,9 @@ def effective_intervals(log: GraphLog, n: int) -> tuple[np.ndarray, np.ndarray, 
     return start, np.append(start[1:], t_end), a
 
 
-def joint_windows(start: np.ndarray, links: np.ndarray) -> tuple[list[tuple[float, float]], int]:
+def joint_windows(
+    start: np.ndarray, links: np.ndarray, tree=None
+) -> tuple[list[tuple[float, float]], int]:
     """The greedy joint-connectivity windows (module docstring).
 
     Parameters
@@ -110,6 +116,9 @@ def joint_windows(start: np.ndarray, links: np.ndarray) -> tuple[list[tuple[floa
         is a graph change.
     links : ndarray of bool, shape (K, n, n)
         The graph of each interval.
+    tree : callable, optional
+        ``tree(a)`` for a boolean ``(n, n)``: whether it has a spanning tree
+        (:func:`spanning_tree` by default; the report passes a memoised one).
 
     Returns
     -------
@@ -118,13 +127,14 @@ def joint_windows(start: np.ndarray, links: np.ndarray) -> tuple[list[tuple[floa
     tail : int
         The first interval of the tail after the last window.
     """
+    tree = spanning_tree if tree is None else tree
     windows = []
     lo = 0
     union = np.zeros(links.shape[1:], dtype=bool)
     for k in range(1, len(start)):
         union |= links[k - 1]
         # a change at start[k]: does the union over [start[lo], start[k]) have a tree?
-        if spanning_tree(union):
+        if tree(union):
             windows.append((float(start[lo]), float(start[k])))
             lo = k
             union = np.zeros_like(union)
@@ -185,8 +195,16 @@ def world_report(log: GraphLog, n: int) -> dict:
     length = end - start
     a = adj > 0
     links = a.sum(axis=(1, 2)).astype(np.int64)
-    trees = np.array([spanning_tree(m) for m in a], dtype=bool)
-    windows, tail = joint_windows(start, a)
+    seen: dict[bytes, bool] = {}  # a proximity graph comes back to the same graphs
+
+    def tree(m: np.ndarray) -> bool:
+        key = np.packbits(m).tobytes()
+        if key not in seen:
+            seen[key] = spanning_tree(m)
+        return seen[key]
+
+    trees = np.array([tree(m) for m in a], dtype=bool)
+    windows, tail = joint_windows(start, a, tree)
     tail_ok = spanning_tree(a[tail:].any(axis=0)) if t_end > start[tail] else None
     ev = np.asarray(log.events, dtype=float).reshape(-1, 4)
     ev = ev[ev[:, 0] <= t_end]
