@@ -283,3 +283,27 @@ def test_periodic_switching_consensus_needs_a_spanning_tree_of_the_union():
     broken = formsim.simulate(_periodic(base, path[:2], 0.5, 60.0))
     assert np.ptp(broken.v[-1], axis=0).max() > 0.1
     np.testing.assert_allclose(broken.v[-1, 3], base.velocities[3], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["paper", "paper+cbf", "linear-consensus", "olfati-saber"])
+def test_moving_obstacle_law_matches_numpy_twin(name):
+    """The compiled right-hand side with the obstacle where it is at t (§11.7) against
+    ClosedLoop's numpy protocol, near the obstacle (every term active)."""
+    from formsim.dynamics import ClosedLoop
+
+    sc = formsim.load_scenario("moving-crossing")
+    sc = dataclasses.replace(sc, protocol=dataclasses.replace(sc.protocol, name=name))
+    loop = ClosedLoop(sc)
+    p = dense.params_from_scenario(sc)
+    rng = np.random.default_rng(np.random.SeedSequence(155))
+    active = 0
+    for t in [0.0, 3.0, 7.9, 8.2, 8.5]:
+        x = sc.positions + np.array([1.5 * t, 0.0]) + rng.normal(scale=0.3, size=(sc.n, 2))
+        v = rng.normal(scale=0.5, size=x.shape)
+        y = loop.pack(x, v)
+        want = loop(t, y)
+        got = dense.rhs(y, p, t=t)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+        c = sc.obstacles[0].center_at(t)
+        active += bool((np.linalg.norm(x - c, axis=1) < sc.obstacles[0].detection_radius).any())
+    assert active >= 2
