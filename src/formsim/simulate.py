@@ -526,8 +526,13 @@ def _package(
         from .metrics_network import network_report
 
         report = network_report(network[0], t_end, scenario.n, scenario.dim)
+    world = None
     if network is not None:  # what the graph did (§11.5-11.6)
         log = graph_log(scenario, network[1], t_end)
+        if log is not None:
+            from .metrics_world import world_report
+
+            world = world_report(log, scenario.n)
     stats = {
         "method": tc.method,
         "backend": engine,
@@ -553,6 +558,7 @@ def _package(
         series.u_nominal,
         network=report,
         world_log=log,
+        world=world,
     )
 
 
