@@ -245,7 +245,7 @@ def test_proximity_changes_where_distance_equals_range(method):
     r = formsim.simulate(sc)
     ev = r.world_log.events
     assert ev.shape[0] > 0
-    for t_e, i, j, on in ev[:6]:
+    for t_e, i, j, _on in ev[:6]:
         # the run cut at the change: its last state is the state at t_e
         cut = formsim.simulate(_time(sc, t_final=float(t_e)))
         d = np.linalg.norm(cut.x[-1, int(i)] - cut.x[-1, int(j)])
