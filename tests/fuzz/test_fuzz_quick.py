@@ -25,6 +25,9 @@ COUNT = 36
 T_CAP = 0.5
 BUDGET = Budget(validate_s=10.0, run_s=20.0, memory_mb=4096)
 
+#: Built-ins that run kernels of their own, warmed up with paper-b's.
+WORLD_BUILTINS = ("moving-crossing", "proximity-flock", "switching-union", "octahedron-delay")
+
 #: Cause -> indices of the cases it fails (seen failing; remove an entry once fixed).
 KNOWN: dict[str, tuple[int, ...]] = {}
 
@@ -49,7 +52,9 @@ def _param(case):
 def verdicts(tmp_path_factory):
     """Every case's verdict, computed two at a time after loading the kernels once."""
     root = tmp_path_factory.mktemp("fuzz")
-    warm_up(root / "warm", T_CAP, names=("paper-b",))
+    # the changing world's built-ins compile kernels of their own (a NetState, moving
+    # obstacles' parameters): loaded here too, outside every case's budget
+    warm_up(root / "warm", T_CAP, names=("paper-b", *WORLD_BUILTINS))
 
     def one(case):
         return check(case, root / f"case-{case.index}", BUDGET, run=_runs(case.index))
