@@ -22,9 +22,12 @@ double root (no sign change) is not reported, and need not be: a touching root o
 change where ``g >= 0``. A root at an end of ``[0, 1]`` is not reported either; the ends
 are candidates anyway. A root exactly at the end of a piece is reported, once.
 
-The numpy twin keeps every root's real part while this one keeps the sign changes, so
-their candidate sets differ by spurious candidates only: the minima agree to rounding
-(about 1e-15 relative), the minimisers where the minimum is unique and not flat.
+The search is the numpy twin's, pruned: it starts from the true ``δ²`` at ``u = 0`` and
+``u = 1`` and skips a feature whose squared distance cannot go below the best so far on
+``[0, 1]`` (its least Bernstein coefficient), which changes no result. The numpy twin
+keeps every root's real part while this one keeps the sign changes, so their candidate
+sets differ by spurious candidates only: the minima agree to rounding (a few 1e-15
+relative in the tests), the minimisers where the minimum is unique and not flat.
 
 The kind and feature codes are literals here (numba freezes a global into its cache, and
 the cache stamp does not cover ``model/shapes.py``); a test pins them to
@@ -291,9 +294,31 @@ def _square_into_f(W, rows, q):
 
 
 @njit(**_KW)
+def _bernstein_lower(W, row, deg):
+    """A lower bound of ``Σ_k W[row, k] u^k`` on ``[0, 1]``: its least Bernstein
+    coefficient, ``b_i = Σ_{j <= i} C(i, j) / C(deg, j) a_j`` (the curve lies in their
+    convex hull)."""
+    low = math.inf
+    for i in range(deg + 1):
+        bi, ratio = 0.0, 1.0
+        for j in range(i + 1):
+            bi += ratio * W[row, j]
+            ratio *= (i - j) / (deg - j) if j < deg else 0.0
+        low = min(low, bi)
+    return low
+
+
+@njit(**_KW)
 def _feature_min(W, q, n_g, chain, best_u, best):
     """Lower ``(best_u, best)`` to the minimum of ``f = W[_F]`` (degree 2q) over ``{u ∈
-    [0, 1] : g_i(u) >= -FEATURE_TOL}``, the ``g_i`` in ``W[_G0 + i]`` (degree q)."""
+    [0, 1] : g_i(u) >= -FEATURE_TOL}``, the ``g_i`` in ``W[_G0 + i]`` (degree q).
+
+    A feature whose ``f`` cannot go below ``best`` anywhere on ``[0, 1]`` (its Bernstein
+    bound) is skipped before any root is sought: it could not win (ties keep the earlier
+    feature), so the result is that of the full search.
+    """
+    if _bernstein_lower(W, _F, 2 * q) >= best:
+        return best_u, best
     nc = 1
     W[_CUT, 0] = 0.0
     for i in range(n_g):
@@ -356,7 +381,17 @@ def shape_step_min(k, R, q, pk, W):
     chain = _P + d
     if _inside(k, R[0], pk):
         return 0.0, 0.0
-    best_u, best = 0.0, math.inf
+    # The true δ² at the ends bounds the minimum from above, so that _feature_min can
+    # skip the features that cannot beat it from the start.
+    best_u, best = 0.0, _closest(k, R[0], pk, W[_RB, :d])[0]
+    for c in range(d):
+        s = 0.0
+        for j in range(q, -1, -1):
+            s += R[j, c]
+        W[_RA, c] = s
+    end = _closest(k, W[_RA, :d], pk, W[_RB, :d])[0]
+    if end < best:
+        best_u, best = 1.0, end
     for f in range(pk.n_faces[k]):
         i0, i1, i2 = pk.faces[k, f, 0], pk.faces[k, f, 1], pk.faces[k, f, 2]
         d00 = d01 = d11 = 0.0
