@@ -202,7 +202,7 @@ def _network_state(scenario: Scenario, engine: str, backend: str, t_eval, y0):
         what = (
             "[network] delays, sampled links or actuator noise"
             if net
-            else "a changing world (graph switches, a proximity graph, moving obstacles)"
+            else "a changing world (graph switches, a proximity graph, moving or shaped obstacles)"
         )
         raise FormsimError(
             "backend",

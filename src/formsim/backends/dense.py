@@ -150,6 +150,7 @@ from .filters import (
 from .network import H_OVERFLOW, P_ACT, P_BP, hist_find, hist_push, net_breakpoint
 from .qp import cbf_bound_code, cbf_work_size
 from .rivals import OS_CONSTANTS, _rival_block, _rival_prologue
+from .shapes import shape_closest, shape_step_min
 from .world import (
     P_LOG,
     P_OVER,
@@ -385,6 +386,15 @@ class CompiledParams(NamedTuple):
     ob_c0: np.ndarray
     ob_vmax: float
     moving_on: object
+    # obstacles with a shape (docs/equations.md §7, backends/shapes.py): per obstacle its
+    # row of the pack ``sh`` or -1 for a ball; scratch per agent: the local point
+    # ``sh_pt`` (n, d) and the offset from the core's closest point ``sh_rel`` (n, d); the
+    # step minimum's workspace ``sh_W``
+    sh_of: np.ndarray
+    sh: object
+    sh_pt: np.ndarray
+    sh_rel: np.ndarray
+    sh_W: np.ndarray
 
 
 def _f64(a, shape=None) -> np.ndarray:
@@ -506,7 +516,28 @@ def params_from_scenario(scenario) -> CompiledParams:
         np.zeros(0) if scenario.protocol.cbf else None,
         np.zeros(0) if LAW_CODES[p.base] != LAW_PAPER else None,
         *_motion_fields(obs, d),
+        *_shape_fields(obs, n, d),
     )
+
+
+def _shape_fields(obs, n: int, d: int) -> tuple:
+    """The obstacles' shapes (:mod:`formsim.model.shapes`) as :class:`CompiledParams`
+    reads them; an empty pack when every obstacle is a ball."""
+    from ..model.shapes import pack_shapes
+    from .shapes import step_scratch
+
+    shapes = [o.shape for o in obs if getattr(o, "shape", None) is not None]
+    sh_of = np.full(len(obs), -1, dtype=np.int64)
+    k = 0
+    for o, ob in enumerate(obs):
+        if getattr(ob, "shape", None) is not None:
+            sh_of[o] = k
+            k += 1
+    if not shapes:
+        sh_of = np.zeros(0, dtype=np.int64)
+    dd = d if d in (2, 3) else 2
+    pack = pack_shapes(shapes, dd) if shapes else pack_shapes([], dd)
+    return (sh_of, pack, np.zeros((n, d)), np.zeros((n, d)), step_scratch(MAX_DEGREE, d))
 
 
 def _motion_fields(obs, d: int) -> tuple:
@@ -815,6 +846,13 @@ def _local_block(i0, i1, y, F, Fv, Fo, Vr, out, p):
                 Fv[i, k] += aij * _velocity_adjust(beta, y[vi + k] - y[vj + k], ee)
         # Σ_k 2 ∂U/∂q (x_i - O_k) where q <= R² (the same formula continued inside r)
         for o in range(nobs):
+            if p.sh_of.size > 0 and p.sh_of[o] >= 0:  # a shape: from its closest point
+                qd = _shape_rel(o, i, y, p)
+                if not (qd > R2[o]):
+                    coef = _obstacle_ds2(oc[o], r2[o], R2[o], qd)
+                    for k in range(d):
+                        Fo[i, k] += coef * p.sh_rel[i, k]
+                continue
             qd = 0.0
             for k in range(d):
                 t = y[xi + k] - C[o, k]
@@ -857,10 +895,57 @@ def _move(t, p, moving_on):
 
 
 @njit(**_HOT)
+def _shape_rel(o, i, y, p):
+    """``δ²`` of agent ``i`` to obstacle ``o``'s core (a shape), with the offset
+    ``x_i - O_o - p*`` left in ``p.sh_rel[i]`` (§7; ``p.centers`` where the obstacle is)."""
+    d = p.d
+    x = p.sh_pt[i]
+    rel = p.sh_rel[i]
+    for k in range(d):
+        x[k] = y[i * d + k] - p.centers[o, k]
+    shape_closest(p.sh_of[o], x, p.sh, rel)
+    d2 = 0.0
+    for k in range(d):
+        rel[k] = x[k] - rel[k]
+        d2 += rel[k] * rel[k]
+    return d2
+
+
+@njit(**_HOT)
+def _obs_d2(o, i, y, p):
+    """``δ²`` of agent ``i`` to obstacle ``o``: ``||x_i - O_o||²`` for a ball, the core's
+    for a shape."""
+    if p.sh_of.size > 0 and p.sh_of[o] >= 0:
+        return _shape_rel(o, i, y, p)
+    d = p.d
+    q = 0.0
+    for k in range(d):
+        t = y[i * d + k] - p.centers[o, k]
+        q += t * t
+    return q
+
+
+@njit(**_HOT)
+def _g_shapes(y, p):
+    """Event function 1 with shapes: ``min_{i,k} δ_ik - r_k`` (NaN propagates)."""
+    best = np.inf
+    for i in range(p.n):
+        for o in range(p.centers.shape[0]):
+            g = np.sqrt(_obs_d2(o, i, y, p)) - p.radius[o]
+            if g != g:
+                return g
+            if g < best:
+                best = g
+    return best
+
+
+@njit(**_HOT)
 def _gp(code, t, y, p):
     """:func:`_g` at time ``t`` (the obstacles where they are then)."""
     if code == 1:
         _move(t, p, p.moving_on)
+        if p.sh_of.size > 0:
+            return _g_shapes(y, p)
     return _g(code, y, p.n, p.d, p.centers, p.radius, p.collision_distance)
 
 
@@ -1844,10 +1929,7 @@ def _screen(code, g1, y1, p, tau, top, margin, om):
         C, R = p.centers, p.radius
         for o in range(C.shape[0]):
             for i in range(n):
-                q = 0.0
-                for k in range(d):
-                    t = y1[i * d + k] - C[o, k]
-                    q += t * t
+                q = _obs_d2(o, i, y1, p)
                 thr = ((R[o] + margin) + tau[i]) + om
                 if not q > thr * thr:
                     return False
@@ -1909,6 +1991,21 @@ def _contact(code, y, n, d, C, R):
     if code == 1:
         return bi, bj
     return min(bi, bj), max(bi, bj)
+
+
+@njit(**_HOT)
+def _contact_shapes(y, p):
+    """:func:`_contact` for code 1 with shapes: the first ``(agent, obstacle)`` of least
+    ``δ - r`` in row-major order."""
+    best = np.inf
+    bi = bj = 0
+    first = True
+    for i in range(p.n):
+        for o in range(p.centers.shape[0]):
+            g = np.sqrt(_obs_d2(o, i, y, p)) - p.radius[o]
+            if first or g < best:
+                best, bi, bj, first = g, i, o, False
+    return bi, bj
 
 
 @njit(**_HOT)
@@ -1997,10 +2094,7 @@ def _extrema_start(t0, y, p, ext_f, ext_i):
         best = np.inf
         agent = 0
         for i in range(n):
-            s = 0.0
-            for k in range(d):
-                t = y[i * d + k] - p.centers[o, k]
-                s += t * t
+            s = _obs_d2(o, i, y, p)
             if s < best:
                 best, agent = s, i
         ext_f[2 + o] = best
@@ -2083,11 +2177,9 @@ def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext
             for k in range(d):
                 om += (p.centers[o, k] - C0[o, k]) ** 2
             om = np.sqrt(om)
+        shaped = p.sh_of.size > 0 and p.sh_of[o] >= 0
         for i in range(n):
-            d2 = 0.0
-            for k in range(d):
-                t = yend[i * d + k] - p.centers[o, k]
-                d2 += t * t
+            d2 = _obs_d2(o, i, yend, p)
             thr = M + sig[i]
             if moving:
                 thr = thr + om
@@ -2104,6 +2196,11 @@ def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext
                     R[c + 1, k] = Ax[c, i * d + k]
                 if moving:
                     R[1, k] -= p.centers[o, k] - C0[o, k]
+            if shaped:  # δ² to the core along the step, exactly (backends/shapes.py)
+                u, val = shape_step_min(p.sh_of[o], R, q, p.sh, p.sh_W)
+                if val < ext_f[2 + o]:
+                    ext_f[2 + o], ext_f[2 + m + o], ext_i[2 + o] = val, t0 + u * (t1 - t0), i
+                continue
             u, val, capped = _poly_min(R, q, ext_f[2 + o], s, bern, stk, lo, hi, left, right)
             if capped:
                 ext_i[2 + m] += 1
@@ -2533,7 +2630,10 @@ def _run(
     if rec:
         if rec == 1:
             _move(rec_t, p, p.moving_on)
-        eva, evb = _contact(rec, evy, n, d, p.centers, p.radius)
+        if rec == 1 and p.sh_of.size > 0:
+            eva, evb = _contact_shapes(evy, p)
+        else:
+            eva, evb = _contact(rec, evy, n, d, p.centers, p.radius)
     elif status == FAIL_UNDERFLOW or status == FAIL_MAXSTEPS or status == FAIL_STALLED:
         _copy(evy, y)  # the finite state it gave up at (_AT_STATE), for the diagnosis
         rec_t = t

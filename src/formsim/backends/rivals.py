@@ -42,6 +42,7 @@ from numba import njit
 
 from ._cache import stamp
 from ._shared import _HOT, LAW_OLFATI_SABER, WS_FO, WS_LR, WS_U, WS_VR, WS_W, _obstacle_ds2
+from .shapes import shape_closest
 
 __all__ = ["lyapunov", "OS_CONSTANTS"]
 
@@ -202,6 +203,20 @@ def _obstacle_sum(i, y, p, Fo):
     for k in range(d):
         Fo[i, k] = 0.0
     for o in range(C.shape[0]):
+        if p.sh_of.size > 0 and p.sh_of[o] >= 0:  # a shape: from its core's closest point
+            x, rel = p.sh_pt[i], p.sh_rel[i]
+            for k in range(d):
+                x[k] = y[xi + k] - C[o, k]
+            shape_closest(p.sh_of[o], x, p.sh, rel)
+            qd = 0.0
+            for k in range(d):
+                rel[k] = x[k] - rel[k]
+                qd += rel[k] * rel[k]
+            if not (qd > R2[o]):
+                coef = _obstacle_ds2(oc[o], r2[o], R2[o], qd)
+                for k in range(d):
+                    Fo[i, k] += coef * rel[k]
+            continue
         qd = 0.0
         for k in range(d):
             t = y[xi + k] - C[o, k]

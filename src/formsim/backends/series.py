@@ -46,6 +46,7 @@ from ._shared import (
     WS_U,
     WS_VR,
     WS_X,
+    _obstacle_ds2,
 )
 from .dense import (
     TERM_SLOTS,
@@ -53,6 +54,7 @@ from .dense import (
     _formation_block,
     _law_range,
     _net_apply,
+    _obs_d2,
     _view,
     _workspace,
     params_from_scenario,
@@ -262,6 +264,18 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, uapp, ku, scal, clear, insi
                 acc += q * q
             norm = big * math.sqrt(acc)
         umax = max(umax, norm)
+    if p.ob_vmax > 0.0:  # moving obstacles: dV/dt gains ∂U/∂t = -Σ_ik ∇_x U_k · dO_k/dt
+        for i in range(n):
+            for o in range(p.centers.shape[0]):
+                qd = _obs_d2(o, i, y, p)
+                dot = 0.0
+                for c in range(d):
+                    e = y[i * d + c] - p.centers[o, c]
+                    if p.sh_of.size > 0 and p.sh_of[o] >= 0:
+                        e = p.sh_rel[i, c]
+                    dot += e * p.ob_vel[o, c]
+                if not (qd > p.obs_R2[o]):
+                    rate -= _obstacle_ds2(p.obs_c[o], p.obs_r2[o], p.obs_R2[o], qd) * dot
     # velocity disagreement: max_i ||v_i - mean v|| (the mean summed in agent order)
     ev = 0.0
     for c in range(d):
@@ -337,10 +351,13 @@ def _sample(t, y, p, ws, out, mean, terms, kt, unom, uapp, ku, scal, clear, insi
         r2 = rad[o] * rad[o]
         big_r2 = big_r[o] * big_r[o]
         for i in range(n):
-            q = 0.0
-            for c in range(d):
-                dx = X[c, i] - C[o, c]
-                q += dx * dx
+            if p.sh_of.size > 0 and p.sh_of[o] >= 0:  # a shape: δ² to its core (§7)
+                q = _obs_d2(o, i, y, p)
+            else:
+                q = 0.0
+                for c in range(d):
+                    dx = X[c, i] - C[o, c]
+                    q += dx * dx
             qmin = min(qmin, q)
             if not (q > big_r2):
                 opot += _obstacle_u(p.gamma, r2, big_r2, q)
@@ -457,8 +474,9 @@ def series_compiled(scenario, t, x, v, params=None, infeasible=None):
     scal = np.empty((T, _NSCAL))
     clear = np.empty((T, p.centers.shape[0]))
     inside = np.empty(T, dtype=np.bool_)
-    # moving obstacles keep their centres in p (dense._move): one thread per parameter set
-    still = p.moving_on is None
+    # moving obstacles keep their centres in p (dense._move), shapes their scratch: one
+    # thread per parameter set
+    still = p.moving_on is None and p.sh_of.size == 0
     if still and T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
         _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, _threads(T))
     else:
@@ -505,7 +523,7 @@ def batch_series(scenario, t, Y, n_out, params=None):
     inside : ndarray of bool, shape (B, T)
     """
     p = params if params is not None else params_from_scenario(scenario)
-    if p.moving_on is not None:  # centres written in p (dense._move): not across threads
+    if p.moving_on is not None or p.sh_of.size > 0:  # p's scratch: not across threads
         raise ValueError("batch_series: moving obstacles need one run per parameter set")
     B, T = Y.shape[0], Y.shape[1]
     scal = np.empty((B, T, _NSCAL))

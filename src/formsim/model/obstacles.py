@@ -19,7 +19,14 @@ __all__ = ["Obstacle", "ObstacleField"]
 
 
 class Obstacle:
-    """A ball of radius ``r`` around ``center`` that agents sense within ``R > r``.
+    """A ball of radius ``r`` around ``center`` that agents sense within ``R > r``; or,
+    with a ``shape``, a convex core ``K`` (segment, box, polygon, polyhedron) around
+    ``center``, rounded by ``r >= 0``.
+
+    With a shape the distance ``δ = dist(x - center, K)`` takes the place of
+    ``||x - O_k||`` everywhere: in eq. (14) (the paper's U with the clearance ``δ - r`` in
+    place of ``||x - O_k|| - r``, a departure named in docs/equations.md §7), in the
+    collision test ``δ <= r`` and in the clearance. A ball is the core ``{0}``.
 
     Parameters
     ----------
@@ -35,9 +42,20 @@ class Obstacle:
         ``(K, 1 + d)`` waypoints ``[t, x, y(, z)]`` with strictly increasing ``t``, or None:
         the centre follows them piecewise linearly and is held past the ends; ``center``
         is then the first waypoint's position. Excludes ``velocity``.
+    shape
+        A :class:`~formsim.model.shapes.Shape` in coordinates relative to ``center``, or
+        None (a ball). ``radius`` may then be 0.
     """
 
-    __slots__ = ("center", "radius", "detection_radius", "velocity", "path")
+    __slots__ = (
+        "center",
+        "radius",
+        "detection_radius",
+        "velocity",
+        "path",
+        "shape",
+        "shape_source",
+    )
 
     def __init__(
         self,
@@ -47,13 +65,29 @@ class Obstacle:
         *,
         velocity=None,
         path=None,
+        shape=None,
         field: str = "obstacle",
     ):
         c = real_array(f"{field}.center", center, ndim=1)
         if c.size < 1:
             raise FormsimError(f"{field}.center", "must have at least one coordinate")
         bounded(f"{field}.center", c)
-        r = real_scalar(f"{field}.radius", radius, positive=True)
+        if shape is not None:
+            from .shapes import Shape
+
+            if not isinstance(shape, Shape):
+                raise FormsimError(
+                    f"{field}.shape", f"expected a Shape, got {type(shape).__name__}"
+                )
+            if shape.dim != c.size:
+                raise FormsimError(
+                    f"{field}.shape", f"is {shape.dim}-D but the centre has {c.size} coordinates"
+                )
+            r = real_scalar(f"{field}.radius", radius)
+            if not r >= 0:
+                raise FormsimError(f"{field}.radius", f"({r!r}) must be >= 0 for a shape")
+        else:
+            r = real_scalar(f"{field}.radius", radius, positive=True)
         big_r = real_scalar(f"{field}.detection_radius", detection_radius, positive=True)
         bounded(f"{field}.detection_radius", np.array(big_r))
         if not big_r > r:
@@ -88,6 +122,9 @@ class Obstacle:
         c.setflags(write=False)
         self.center, self.radius, self.detection_radius = c, r, big_r
         self.velocity, self.path = vel, pth
+        self.shape = shape
+        # the scenario table a shape was read from (to_dict writes it back), or None
+        self.shape_source = None
 
     @property
     def moving(self) -> bool:
@@ -135,9 +172,32 @@ class Obstacle:
     def dim(self) -> int:
         return self.center.size
 
-    def clearance(self, x: np.ndarray) -> np.ndarray:
-        """``||x_i - O|| - r`` for positions ``(..., n, d)``; shape ``(..., n)``."""
-        return np.sqrt(((x - self.center) ** 2).sum(-1)) - self.radius
+    def offset(self, x: np.ndarray, t=None) -> np.ndarray:
+        """``x_i - O_k(t) - p*``, shape ``(..., n, d)``, for positions ``(..., n, d)``: the
+        vector from the core's closest point (the centre for a ball) to each agent.
+
+        ``t``: None or a float (one time), or ``(T,)`` times for ``x`` ``(T, n, d)``; a
+        still obstacle ignores it.
+        """
+        x = np.asarray(x, dtype=float)
+        if t is None or not self.moving:
+            rel = x - self.center
+        else:
+            c = self.center_at(t)
+            rel = x - (c[:, None, :] if np.ndim(t) == 1 else c)
+        if self.shape is not None:
+            flat = rel.reshape(-1, self.dim)
+            p, _ = self.shape.closest(flat)
+            rel = (flat - p).reshape(rel.shape)
+        return rel
+
+    def clearance(self, x: np.ndarray, t=None) -> np.ndarray:
+        """``δ_i - r``: ``||x_i - O|| - r`` for a ball, ``dist(x_i - O, K) - r`` for a shape,
+        for positions ``(..., n, d)`` (at times ``t``, see :meth:`offset`); ``(..., n)``."""
+        if self.shape is None and (t is None or not self.moving):
+            return np.sqrt(((x - self.center) ** 2).sum(-1)) - self.radius
+        rel = self.offset(x, t)
+        return np.sqrt((rel * rel).sum(-1)) - self.radius
 
     def __eq__(self, other) -> bool:
         return (
@@ -147,6 +207,7 @@ class Obstacle:
             and self.detection_radius == other.detection_radius
             and _same(self.velocity, other.velocity)
             and _same(self.path, other.path)
+            and _same_shape(self.shape, other.shape)
         )
 
     __hash__ = None
@@ -157,6 +218,8 @@ class Obstacle:
             motion = f", velocity={self.velocity.tolist()}"
         elif self.path is not None:
             motion = f", path={self.path.tolist()}"
+        if self.shape is not None:
+            motion += f", shape={self.shape.kind}({len(self.shape.vertices)} vertices)"
         return (
             f"Obstacle(center={self.center.tolist()}, radius={self.radius:g}, "
             f"detection_radius={self.detection_radius:g}{motion})"
@@ -165,6 +228,12 @@ class Obstacle:
 
 def _same(a, b) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
+def _same_shape(a, b) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.kind == b.kind and np.array_equal(a.vertices, b.vertices)
 
 
 class ObstacleField:
@@ -194,11 +263,15 @@ class ObstacleField:
     def __len__(self) -> int:
         return len(self.obstacles)
 
-    def distances(self, x: np.ndarray) -> np.ndarray:
-        """``δ_ik = ||x_i - O_k||`` for positions ``(..., n, d)``; shape ``(..., n, m)``."""
-        diff = x[..., :, None, :] - self.centers
-        return np.sqrt((diff**2).sum(-1))
+    def distances(self, x: np.ndarray, t=None) -> np.ndarray:
+        """``δ_ik = ||x_i - O_k||`` (``dist(x_i - O_k, K_k)`` for a shape) for positions
+        ``(..., n, d)`` (at times ``t``, :meth:`Obstacle.offset`); shape ``(..., n, m)``."""
+        if t is None and not any(o.shape is not None for o in self.obstacles):
+            diff = x[..., :, None, :] - self.centers
+            return np.sqrt((diff**2).sum(-1))
+        out = [np.sqrt((o.offset(x, t) ** 2).sum(-1)) for o in self.obstacles]
+        return np.stack(out, axis=-1) if out else np.zeros(np.shape(x)[:-1] + (0,))
 
-    def clearance(self, x: np.ndarray) -> np.ndarray:
+    def clearance(self, x: np.ndarray, t=None) -> np.ndarray:
         """``δ_ik - r_k``, shape ``(..., n, m)``."""
-        return self.distances(x) - self.radius
+        return self.distances(x, t) - self.radius

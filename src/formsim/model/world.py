@@ -121,11 +121,15 @@ def graph_changes(scenario) -> list[tuple[float, np.ndarray]]:
 
 def world_active(scenario) -> bool:
     """Whether the run needs the changing-world machinery: an effective graph switch, a
-    proximity graph, or an obstacle that moves."""
+    proximity graph, an obstacle that moves, or one with a shape."""
     w = getattr(scenario, "world", None)
     if w is not None and (w.proximity is not None or graph_changes(scenario)):
         return True
-    return any(getattr(o, "moving", False) for o in scenario.obstacles)
+    # obstacles that move, or have a shape: the compiled engine only (its exact minima)
+    return any(
+        getattr(o, "moving", False) or getattr(o, "shape", None) is not None
+        for o in scenario.obstacles
+    )
 
 
 def centers_at(obstacles, t) -> np.ndarray:

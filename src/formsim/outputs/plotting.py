@@ -47,7 +47,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Polygon
 from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from ..errors import FormsimWarning
@@ -548,15 +548,52 @@ def _obstacle_reach(ob, t: np.ndarray) -> np.ndarray:
     return obstacle_track(ob, float(t[0]), float(t[-1]))[1]
 
 
-def _obstacle_circles(ax, c, ob, *, faint: bool = False) -> list:
+def shape_outline(ob, c, dims, radius: float) -> np.ndarray:
+    """The outline ``(K, 2)`` in the plane ``dims`` of an obstacle's core (a shape, §7)
+    at centre ``c`` (already in ``dims``) grown by ``radius``: the convex hull of the
+    projected vertices, each with a 48-gon of that radius (the Minkowski sum, to within
+    0.2 % of the radius)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = ob.shape.vertices[:, list(dims)] + np.asarray(c)
+    if radius > 0:
+        ang = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+        ring = radius * np.c_[np.cos(ang), np.sin(ang)]
+        pts = (pts[:, None, :] + ring[None, :, :]).reshape(-1, 2)
+    try:
+        return pts[ConvexHull(pts).vertices]
+    except (QhullError, ValueError):  # a bare segment, or a flat projection: its points
+        return pts
+
+
+def _obstacle_patch(c, ob, dims, radius: float, **kw):
+    """A ball's circle, or a shape's outline (grown by ``radius``), at ``c``."""
+    if getattr(ob, "shape", None) is None:
+        return Circle(c, radius, **kw)
+    return Polygon(shape_outline(ob, c, dims, radius), closed=True, **kw)
+
+
+def _obstacle_circles(ax, c, ob, *, faint: bool = False, dims=(0, 1)) -> list:
     """An obstacle's body (``r``, filled) and detection zone (``R``, dashed) at ``c``;
-    ``faint``: where a moving one was at the start."""
+    ``faint``: where a moving one was at the start. A shape (§7) is drawn as its core
+    grown by ``r`` and by ``R``."""
     alpha = 0.9 if not faint else 0.22
-    body = Circle(
-        c, ob.radius, facecolor="0.55", edgecolor="0.25", linewidth=1.0, alpha=alpha, zorder=1
-    )
-    zone = Circle(
+    lw = 1.0 if getattr(ob, "shape", None) is None or ob.radius > 0 else 2.5
+    body = _obstacle_patch(
         c,
+        ob,
+        dims,
+        ob.radius,
+        facecolor="0.55",
+        edgecolor="0.25",
+        linewidth=lw,
+        alpha=alpha,
+        zorder=1,
+    )
+    zone = _obstacle_patch(
+        c,
+        ob,
+        dims,
         ob.detection_radius,
         facecolor="none",
         edgecolor="0.25",
@@ -579,16 +616,18 @@ def _draw_obstacles_2d(ax, result, dims, t_span=None, snap_times=(), snap_shades
     dims = list(dims)
     for ob in result.scenario.obstacles:
         if not ob.moving:
-            patches += _obstacle_circles(ax, ob.center[dims], ob)
+            patches += _obstacle_circles(ax, ob.center[dims], ob, dims=dims)
             continue
         t0, t1 = t_span
         times, track = obstacle_track(ob, t0, t1)
         ax.plot(track[:, dims[0]], track[:, dims[1]], color="0.25", ls=(0, (6, 3)), lw=1.3)
-        patches += _obstacle_circles(ax, track[0, dims], ob, faint=True)
+        patches += _obstacle_circles(ax, track[0, dims], ob, faint=True, dims=dims)
         for ts, shade in zip(snap_times, snap_shades, strict=True):
             if t0 < ts < t1:
-                ring = Circle(
+                ring = _obstacle_patch(
                     ob.center_at(ts)[dims],
+                    ob,
+                    dims,
                     ob.radius,
                     facecolor="none",
                     edgecolor=shade,
@@ -597,7 +636,7 @@ def _draw_obstacles_2d(ax, result, dims, t_span=None, snap_times=(), snap_shades
                 )
                 ax.add_patch(ring)
                 patches.append(ring)
-        patches += _obstacle_circles(ax, track[-1, dims], ob)
+        patches += _obstacle_circles(ax, track[-1, dims], ob, dims=dims)
     return patches
 
 

@@ -104,7 +104,8 @@ class VelocityConsensusTerm(Term):
 
 
 def obstacle_offsets(x, field: ObstacleField, t=0.0, moving: bool | None = None) -> np.ndarray:
-    """``x_i - O_k(t)``, shape ``(..., n, m, d)``, for positions ``x`` ``(..., n, d)``.
+    """``x_i - O_k(t)``, shape ``(..., n, m, d)``, for positions ``x`` ``(..., n, d)``;
+    for an obstacle with a shape, ``x_i - O_k(t) - p*``, from the core's closest point.
 
     Still obstacles (``moving`` False, or no obstacle of ``field`` moves): ``x_i - O_k``
     with the fixed centres, the arithmetic of a fixed world bit for bit. Moving ones
@@ -114,11 +115,19 @@ def obstacle_offsets(x, field: ObstacleField, t=0.0, moving: bool | None = None)
     if moving is None:
         moving = any(o.moving for o in field.obstacles)
     if not moving:
-        return x[..., :, None, :] - field.centers
-    c = centers_at(field.obstacles, t)  # (m, d), or t.shape + (m, d)
-    if c.ndim > 2:
-        c = c[..., None, :, :]  # against x[..., :, None, :]: one centre set per state
-    return x[..., :, None, :] - c
+        rel = x[..., :, None, :] - field.centers
+    else:
+        c = centers_at(field.obstacles, t)  # (m, d), or t.shape + (m, d)
+        if c.ndim > 2:
+            c = c[..., None, :, :]  # against x[..., :, None, :]: one centre set per state
+        rel = x[..., :, None, :] - c
+    for k, o in enumerate(field.obstacles):
+        if o.shape is not None:  # from the core's closest point (docs/equations.md §7)
+            part = rel[..., k, :]
+            flat = part.reshape(-1, part.shape[-1])
+            p, _ = o.shape.closest(flat)
+            rel[..., k, :] = (flat - p).reshape(part.shape)
+    return rel
 
 
 class ObstacleAvoidanceTerm(Term):

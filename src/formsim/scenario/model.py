@@ -538,6 +538,18 @@ def _check_parts(sc: Scenario) -> None:
     for k, ob in enumerate(sc.obstacles):
         if not isinstance(ob, Obstacle) or ob.dim != d:
             raise ScenarioError(f"obstacles[{k}]", f"expected an Obstacle in {d}-D")
+    shaped = [k for k, ob in enumerate(sc.obstacles) if ob.shape is not None]
+    if shaped and (sc.protocol.cbf or sc.protocol.base == "olfati-saber"):
+        why = (
+            "the CBF filter's barriers are balls"
+            if sc.protocol.cbf
+            else "olfati-saber's β-agents project onto balls"
+        )
+        raise ScenarioError(
+            "protocol.name",
+            f"({sc.protocol.name!r}) does not take obstacles[{shaped[0]}].shape ({why}); use "
+            "paper or linear-consensus, or ball obstacles",
+        )
     if sc.reference is not None and not isinstance(sc.reference, Reference):
         raise ScenarioError("reference", f"expected a Reference, got {type(sc.reference).__name__}")
     for key in ("collision_distance", "formation_tolerance", "velocity_tolerance"):
@@ -1342,7 +1354,7 @@ def _scenario_from_dict(data: dict) -> Scenario:
         for key in ("count", "region", "clearance", "seed"):
             if key in ob:
                 raise ScenarioError(f"{where}.{key}", "only applies with count (a generator)")
-        obstacle = _obstacle_from_dict(ob, where)
+        obstacle = _obstacle_from_dict(ob, where, dim)
         if obstacle.dim != dim:
             raise ScenarioError(
                 f"{where}.center", f"has {obstacle.dim} coordinates but agents live in {dim}-D"
@@ -1461,12 +1473,31 @@ def _generated_count(ob) -> int:
     return 1
 
 
-def _obstacle_from_dict(ob: dict, where: str) -> Obstacle:
-    """One ``[[obstacles]]`` entry with a ``center``, still or moving (§11.7).
+def _obstacle_from_dict(ob: dict, where: str, dim: int = 0) -> Obstacle:
+    """One ``[[obstacles]]`` entry with a ``center``, still or moving (§11.7), a ball or
+    a shape (§7: ``shape`` with ``points``, or ``size`` and ``angle`` for a box).
 
     ``velocity = [...]`` (m/s) or ``path = [[t, x, y(, z)], ...]``; with a path ``center``
     may be left out (it is the first waypoint's position) and, if given, must equal it.
+    A shape's ``points`` are relative to ``center``, which defaults to the origin (the
+    points are then where they are); its ``radius`` (rounding) defaults to 0.
     """
+    shape = None
+    if "shape" in ob:
+        from ..model.shapes import Shape
+
+        shape = Shape.from_table(ob, dim, where)
+        ob = dict(ob)
+        ob.setdefault("radius", 0.0)
+        if "center" not in ob and "path" not in ob:
+            ob["center"] = [0.0] * dim
+    else:
+        for key in ("points", "size", "angle"):
+            if key in ob:
+                raise ScenarioError(
+                    f"{where}.{key}",
+                    'only applies with shape ("segment", "box", "polygon", "polyhedron")',
+                )
     if "velocity" in ob and "path" in ob:
         raise ScenarioError(f"{where}.path", "give either velocity or path, not both")
     center = ob.get("center")
@@ -1487,8 +1518,11 @@ def _obstacle_from_dict(ob: dict, where: str) -> Obstacle:
         ob["detection_radius"],
         velocity=ob.get("velocity"),
         path=ob.get("path"),
+        shape=shape,
         field=where,
     )
+    if shape is not None:
+        obstacle.shape_source = {k: ob[k] for k in ("shape", "points", "size", "angle") if k in ob}
     if obstacle.path is not None and not np.array_equal(obstacle.center, obstacle.path[0, 1:]):
         raise ScenarioError(
             f"{where}.center",
@@ -1510,6 +1544,14 @@ def _obstacle_to_dict(o: Obstacle) -> dict:
         out["velocity"] = o.velocity.tolist()
     if o.path is not None:
         out["path"] = o.path.tolist()
+    if o.shape is not None:
+        src = o.shape_source
+        if src is None:  # built in Python: its vertices (a box as a polygon or polyhedron)
+            kind = o.shape.kind
+            if kind == "box":
+                kind = "polygon" if o.dim == 2 else "polyhedron"
+            src = {"shape": kind, "points": o.shape.vertices.tolist()}
+        out.update(copy.deepcopy(src))
     return out
 
 

@@ -109,6 +109,11 @@ SCHEMA: dict[str, Any] = {
             # §11.7: a moving obstacle (one of the two).
             "velocity": None,
             "path": None,
+            # §7: a convex core instead of a ball (model/shapes.py)
+            "shape": None,
+            "points": None,
+            "size": None,
+            "angle": None,
             "count": None,
             "region": None,
             "clearance": None,
