@@ -307,3 +307,20 @@ def test_moving_obstacle_law_matches_numpy_twin(name):
         c = sc.obstacles[0].center_at(t)
         active += bool((np.linalg.norm(x - c, axis=1) < sc.obstacles[0].detection_radius).any())
     assert active >= 2
+
+
+def test_lyapunov_rate_counts_the_obstacle_motion():
+    """dV/dt of the series (§9) with a moving obstacle includes ∂U/∂t: it matches the
+    time derivative of V along the run to the finite-difference error."""
+    from formsim.backends.series import series_compiled
+
+    sc = formsim.load_scenario("moving-crossing")
+    sc = dataclasses.replace(sc, actuator=dataclasses.replace(sc.actuator, u_max=None))
+    sc = _time(sc, dt=0.001, t_final=12.0)
+    r = formsim.simulate(sc)
+    s = series_compiled(sc, r.t, r.x, r.v)
+    near = np.linalg.norm(r.x - sc.obstacles[0].center_at(r.t)[:, None], axis=-1).min(1)
+    assert (near < sc.obstacles[0].detection_radius).sum() > 100  # the term acts
+    fd = np.gradient(s.lyapunov, r.t)
+    err = np.abs(fd - s.lyapunov_rate)[5:-5]
+    assert err.max() < 1e-4 * np.abs(s.lyapunov_rate).max() + 5e-3

@@ -497,7 +497,8 @@ def _raw_metrics(scenario, t, series: Series, status, event, extrema, event_mini
             d_event, c_event = (np.asarray(a, dtype=float).reshape(-1) for a in event_minima)
         else:
             xe = event.x[None]
-            c_event = [float(ob.clearance(xe).min()) for ob in scenario.obstacles]
+            te = float(event.t)  # a moving obstacle where it is then (§11.7)
+            c_event = [float(ob.clearance(xe, te).min()) for ob in scenario.obstacles]
             d_event = min_pair_distance_series(xe) if dmin is not None else None
         for k in range(n_obs):
             clear[k] = min(clear[k], float(c_event[k]))

@@ -211,7 +211,8 @@ def _figures(results: dict, out: Path) -> None:
         if not r.scenario.obstacles:
             continue
         any_obstacle = True
-        clear = np.min([ob.clearance(r.x).min(axis=1) for ob in r.scenario.obstacles], axis=0)
+        # moving obstacles where they are at each sample (§11.7)
+        clear = np.min([ob.clearance(r.x, r.t).min(axis=1) for ob in r.scenario.obstacles], axis=0)
         ax.plot(r.t, clear, label=f"{name} ({r.status})")
         if r.event is not None and r.event.obstacle is not None:
             ax.plot([r.event.t], [0.0], "rx", ms=9)
