@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Polygon
 
 from ..checks import integer
 from ..errors import FormsimError
@@ -28,6 +28,7 @@ from .plotting import (
     formation_edges,
     missing_glyphs,
     obstacle_track,
+    shape_outline,
 )
 
 __all__ = ["save_animation", "check_animation_options"]
@@ -167,10 +168,31 @@ def save_animation(
     movers = []
     for ob in sc.obstacles:
         c = _planar(ob.center)
-        body = Circle(c, ob.radius, facecolor="0.55", edgecolor="0.25", zorder=1)
-        zone = Circle(
-            c, ob.detection_radius, facecolor="none", edgecolor="0.25", linestyle="--", zorder=1
-        )
+        if ob.shape is not None:  # its core grown by r and by R (§7), in the x-y plane
+            body = Polygon(
+                shape_outline(ob, c, (0, 1), ob.radius),
+                facecolor="0.55",
+                edgecolor="0.25",
+                linewidth=1.0 if ob.radius > 0 else 2.5,
+                zorder=1,
+            )
+            zone = Polygon(
+                shape_outline(ob, c, (0, 1), ob.detection_radius),
+                facecolor="none",
+                edgecolor="0.25",
+                linestyle="--",
+                zorder=1,
+            )
+        else:
+            body = Circle(c, ob.radius, facecolor="0.55", edgecolor="0.25", zorder=1)
+            zone = Circle(
+                c,
+                ob.detection_radius,
+                facecolor="none",
+                edgecolor="0.25",
+                linestyle="--",
+                zorder=1,
+            )
         ax.add_patch(body)
         ax.add_patch(zone)
         if ob.moving:
@@ -297,8 +319,12 @@ def _write_frames(writer, fig, tmp, dpi, frames, trail_idx, trail, t, p, ev, n, 
         for k in frames:
             for ob, body, zone in movers:  # where the obstacle is at this frame's time
                 c = _planar(ob.center_at(t[k]))
-                body.set_center(c)
-                zone.set_center(c)
+                if ob.shape is not None:
+                    body.set_xy(shape_outline(ob, c, (0, 1), ob.radius))
+                    zone.set_xy(shape_outline(ob, c, (0, 1), ob.detection_radius))
+                else:
+                    body.set_center(c)
+                    zone.set_center(c)
             past = trail_idx[trail_idx < k]
             if trail is not None:
                 past = past[t[past] >= t[k] - trail]

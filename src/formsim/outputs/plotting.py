@@ -777,6 +777,19 @@ def _draw_3d(ax, result) -> None:
                 linewidth=0,
             )
             c = track[-1, :, None, None]
+        if ob.shape is not None:  # the core's hull (§7); its rounding r is not drawn
+            from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+            verts = ob.shape.vertices + c[:, 0, 0]
+            if len(ob.shape.faces):
+                tris = [verts[list(f)] for f in ob.shape.faces]
+                ax.add_collection3d(
+                    Poly3DCollection(tris, facecolor="0.55", edgecolor="0.3", alpha=0.6)
+                )
+            else:
+                for a, b in ob.shape.edges:
+                    ax.plot(*verts[[a, b]].T, color="0.4", linewidth=2.5)
+            continue
         body = c + ob.radius * sphere
         zone = c + ob.detection_radius * sphere
         ax.plot_surface(*body, color="0.55", alpha=0.8, linewidth=0)
