@@ -66,3 +66,26 @@ def test_world_builtins_refuse_numpy_in_one_line(name):
     sc = formsim.load_scenario(name)
     with pytest.raises(formsim.FormsimError, match="compiled engine only"):
         formsim.simulate(sc, backend="numpy")
+
+
+def test_run_writes_the_graph_changes(tmp_path):
+    """`formsim run` on a switching schedule: graph.csv lists every switch, summary.json
+    has the world block, world.png is written, and the run line names the graph."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "su"
+    cmd = [sys.executable, "-m", "formsim", "run", "switching-union", "--out", str(out)]
+    cmd += ["--set", "time.t_final=1.0"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    rows = (out / "graph.csv").read_text().splitlines()
+    assert rows[0] == "t,change,i,j,links"
+    times = [float(r.split(",")[0]) for r in rows[1:]]
+    assert times == pytest.approx([0.2, 0.4, 0.6, 0.8], abs=1e-12)
+    assert all(r.split(",")[1] == "switch" for r in rows[1:])
+    world = json.loads((out / "summary.json").read_text())["world"]
+    assert world["changes"] == 4 and world["spanning_tree"]["fraction"] == 0.0
+    assert (out / "world.png").stat().st_size > 10_000
+    assert "graph" in proc.stdout and "4 changes" in proc.stdout

@@ -20,6 +20,7 @@ __all__ = [
     "summary_dict",
     "network_summary",
     "world_summary",
+    "graph_changes_csv",
     "write_run",
     "write_run_into",
     "SUMMARY_KEYS",
@@ -78,6 +79,25 @@ def network_summary(report: dict, n: int) -> dict:
 #: ``summary.json``'s ``world`` block lists at most this many joint-connectivity windows
 #: (the first ones; ``world.joint.windows_listed`` says how many, ``count`` how many in all).
 WORLD_WINDOWS_MAX = 200
+
+
+def graph_changes_csv(log) -> str:
+    """``graph.csv``: one row per change of the graph, ``t`` (s), ``change`` (``switch``:
+    the schedule's next graph; ``on`` / ``off``: a proximity link, both directions),
+    ``i``, ``j`` (the link's agents; empty for a switch), ``links`` (directed links after
+    the change)."""
+    rows = ["t,change,i,j,links"]
+    events = {float(e[0]): [] for e in log.events}
+    for t, i, j, on in log.events:
+        events[float(t)].append((int(i), int(j), "on" if on else "off"))
+    for k in range(1, len(log.times)):
+        t = float(log.times[k])
+        links = int(np.count_nonzero(log.adjacency[k]))
+        if t in events:
+            rows += [f"{t!r},{what},{i},{j},{links}" for i, j, what in events[t]]
+        else:
+            rows.append(f"{t!r},switch,,,{links}")
+    return "\n".join(rows) + "\n"
 
 
 def world_summary(report: dict) -> dict:
@@ -255,6 +275,11 @@ def write_run_into(
     toml = out / "scenario.toml"
     atomic_write(toml, result.scenario.to_toml().encode())
     written.append(toml)
+    log = getattr(result, "world_log", None)
+    if log is not None:  # every change of the graph (§11.5-11.6), in time order
+        path = out / "graph.csv"
+        atomic_write(path, graph_changes_csv(log).encode())
+        written.append(path)
     if plots and getattr(result.scenario, "sparse", False):
         from .swarm_figures import save_swarm_figures
 
