@@ -324,3 +324,24 @@ def test_lyapunov_rate_counts_the_obstacle_motion():
     fd = np.gradient(s.lyapunov, r.t)
     err = np.abs(fd - s.lyapunov_rate)[5:-5]
     assert err.max() < 1e-4 * np.abs(s.lyapunov_rate).max() + 5e-3
+
+
+def test_switch_with_graph_pairs_equals_restarted_runs(paper_b):
+    """pairs = "graph": a switch changes the formation pairs too. The switched run equals
+    two runs, the second started at the switch from the first's end on the new graph."""
+    sc = _time(dataclasses.replace(paper_b, pairs="graph", obstacles=()), rtol=1e-11, atol=1e-11)
+    n = sc.n
+    ring = Graph(sc.graph.adjacency)
+    full = Graph(np.ones((n, n)) - np.eye(n))
+    ts, tf = 3.0, 6.0
+    switched = formsim.simulate(
+        _time(dataclasses.replace(sc, world=World(switches=(GraphSwitch(ts, full),))), t_final=tf)
+    )
+    first = formsim.simulate(_time(sc, t_final=ts))
+    second = dataclasses.replace(sc.with_state(first.x[-1], first.v[-1]), graph=full)
+    second = formsim.simulate(_time(second, t_final=tf - ts))
+    np.testing.assert_allclose(switched.x[-1], second.x[-1], atol=1e-8)
+    np.testing.assert_allclose(switched.v[-1], second.v[-1], atol=1e-8)
+    # and the formation law did change: the ring alone ends elsewhere
+    alone = formsim.simulate(_time(dataclasses.replace(sc, graph=ring), t_final=tf))
+    assert np.abs(alone.x[-1] - switched.x[-1]).max() > 1e-3
