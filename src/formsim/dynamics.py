@@ -67,10 +67,10 @@ class ClosedLoop:
         if len(f):
 
             def g_obstacle(t, y):
-                return float(f.clearance(self.unpack(y)[0]).min())
+                return float(f.clearance(self.unpack(y)[0], self._when(t)).min())
 
             def describe_obstacle(t, y):
-                i, k = self.obstacle_contact(y)
+                i, k = self.obstacle_contact(y, t)
                 return Outcome.EVENT_OBSTACLE.message(t=t, agent=i, obstacle=k, radius=f.radius[k])
 
             screen = obstacle_screen(self.n, self.d, f.centers, f.radius)
@@ -129,8 +129,13 @@ class ClosedLoop:
                 first = (k, i, i + 1 + int(np.flatnonzero((dk * dk).sum(-1) == 0)[0]))
         return first
 
-    def obstacle_contact(self, y) -> tuple[int, int]:
-        c = self.field.clearance(self.unpack(y)[0])
+    def _when(self, t):
+        """``t`` where an obstacle moves (§11.7), else None (the still arithmetic)."""
+        return t if any(o.moving for o in self.field.obstacles) else None
+
+    def obstacle_contact(self, y, t=None) -> tuple[int, int]:
+        """``(agent, obstacle)`` of the least clearance at state ``y`` (at time ``t``)."""
+        c = self.field.clearance(self.unpack(y)[0], None if t is None else self._when(t))
         i, k = np.unravel_index(np.argmin(c), c.shape)
         return int(i), int(k)
 
@@ -189,7 +194,7 @@ class ClosedLoop:
             i = int(np.argmax(mag))
             words = [f"at t={t:.6g} s agent {i} has the largest input (||u|| = {mag[i]:.3g} m/s^2)"]
             if len(self.field):
-                c = self.field.clearance(x)[i]
+                c = self.field.clearance(x, self._when(t))[i]
                 k = int(np.argmin(c))
                 words.append(f"{c[k]:.3g} m from the surface of obstacles[{k}]")
             agents: tuple[int, ...] = (i,)

@@ -472,7 +472,7 @@ def _package(
         rec = sol.event
         xe, ve = loop.unpack(rec.y)
         if rec.name == "obstacle":
-            i, k = loop.obstacle_contact(rec.y)
+            i, k = loop.obstacle_contact(rec.y, rec.t)
             event = EventInfo("obstacle", rec.t, (i,), k, xe, ve)
         else:
             i, j = loop.agent_contact(rec.y)

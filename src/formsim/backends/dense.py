@@ -150,7 +150,7 @@ from .filters import (
 from .network import H_OVERFLOW, P_ACT, P_BP, hist_find, hist_push, net_breakpoint
 from .qp import cbf_bound_code, cbf_work_size
 from .rivals import OS_CONSTANTS, _rival_block, _rival_prologue
-from .shapes import shape_closest, shape_step_min
+from .shapes import params_pack, shape_closest, shape_step_min
 from .world import (
     P_LOG,
     P_OVER,
@@ -387,11 +387,22 @@ class CompiledParams(NamedTuple):
     ob_vmax: float
     moving_on: object
     # obstacles with a shape (docs/equations.md §7, backends/shapes.py): per obstacle its
-    # row of the pack ``sh`` or -1 for a ball; scratch per agent: the local point
-    # ``sh_pt`` (n, d) and the offset from the core's closest point ``sh_rel`` (n, d); the
-    # step minimum's workspace ``sh_W``
+    # row of the pack or -1 for a ball; the pack's arrays (ShapePack's fields, flat: a
+    # parallel kernel takes no tuple inside a tuple; shapes.params_pack rebuilds it);
+    # scratch per agent: the local point ``sh_pt`` (n, d) and the offset from the core's
+    # closest point ``sh_rel`` (n, d); the step minimum's workspace ``sh_W``
     sh_of: np.ndarray
-    sh: object
+    sh_kind: np.ndarray
+    sh_nv: np.ndarray
+    sh_vert: np.ndarray
+    sh_ne: np.ndarray
+    sh_edges: np.ndarray
+    sh_nf: np.ndarray
+    sh_faces: np.ndarray
+    sh_normals: np.ndarray
+    sh_nh: np.ndarray
+    sh_A: np.ndarray
+    sh_b: np.ndarray
     sh_pt: np.ndarray
     sh_rel: np.ndarray
     sh_W: np.ndarray
@@ -537,7 +548,7 @@ def _shape_fields(obs, n: int, d: int) -> tuple:
         sh_of = np.zeros(0, dtype=np.int64)
     dd = d if d in (2, 3) else 2
     pack = pack_shapes(shapes, dd) if shapes else pack_shapes([], dd)
-    return (sh_of, pack, np.zeros((n, d)), np.zeros((n, d)), step_scratch(MAX_DEGREE, d))
+    return (sh_of, *pack, np.zeros((n, d)), np.zeros((n, d)), step_scratch(MAX_DEGREE, d))
 
 
 def _motion_fields(obs, d: int) -> tuple:
@@ -903,7 +914,7 @@ def _shape_rel(o, i, y, p):
     rel = p.sh_rel[i]
     for k in range(d):
         x[k] = y[i * d + k] - p.centers[o, k]
-    shape_closest(p.sh_of[o], x, p.sh, rel)
+    shape_closest(p.sh_of[o], x, params_pack(p), rel)
     d2 = 0.0
     for k in range(d):
         rel[k] = x[k] - rel[k]
@@ -2197,7 +2208,7 @@ def _extrema_step(kind, t0, t1, h, y0, ystep, yend, f0, f1, Q, p, xb, ext_f, ext
                 if moving:
                     R[1, k] -= p.centers[o, k] - C0[o, k]
             if shaped:  # δ² to the core along the step, exactly (backends/shapes.py)
-                u, val = shape_step_min(p.sh_of[o], R, q, p.sh, p.sh_W)
+                u, val = shape_step_min(p.sh_of[o], R, q, params_pack(p), p.sh_W)
                 if val < ext_f[2 + o]:
                     ext_f[2 + o], ext_f[2 + m + o], ext_i[2 + o] = val, t0 + u * (t1 - t0), i
                 continue

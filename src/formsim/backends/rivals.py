@@ -42,7 +42,7 @@ from numba import njit
 
 from ._cache import stamp
 from ._shared import _HOT, LAW_OLFATI_SABER, WS_FO, WS_LR, WS_U, WS_VR, WS_W, _obstacle_ds2
-from .shapes import shape_closest
+from .shapes import params_pack, shape_closest
 
 __all__ = ["lyapunov", "OS_CONSTANTS"]
 
@@ -207,7 +207,7 @@ def _obstacle_sum(i, y, p, Fo):
             x, rel = p.sh_pt[i], p.sh_rel[i]
             for k in range(d):
                 x[k] = y[xi + k] - C[o, k]
-            shape_closest(p.sh_of[o], x, p.sh, rel)
+            shape_closest(p.sh_of[o], x, params_pack(p), rel)
             qd = 0.0
             for k in range(d):
                 rel[k] = x[k] - rel[k]

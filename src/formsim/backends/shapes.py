@@ -41,10 +41,18 @@ import math
 import numpy as np
 from numba import njit
 
+from ..model.shapes import ShapePack
 from ._cache import stamp
 from ._shared import _HOT
 
-__all__ = ["shape_closest", "shape_feature", "shape_step_min", "step_scratch", "FEATURE_TOL"]
+__all__ = [
+    "params_pack",
+    "shape_closest",
+    "shape_feature",
+    "shape_step_min",
+    "step_scratch",
+    "FEATURE_TOL",
+]
 
 _KW = {**_HOT, "nogil": True, "boundscheck": False}
 
@@ -58,6 +66,26 @@ _EPS = 2.220446049250313e-16
 # two ping-pong rows of the root finder, then d rows of a vector polynomial and the
 # derivative chain.
 _F, _DF, _G0, _CUT, _CRIT, _RA, _RB, _OUT, _P = 0, 1, 2, 5, 6, 7, 8, 9, 10
+
+
+@njit(inline="always", **_KW)
+def params_pack(p):
+    """The :class:`~formsim.model.shapes.ShapePack` of the compiled parameters' flat shape
+    fields (``sh_kind`` ... ``sh_b`` of :class:`formsim.backends.dense.CompiledParams`,
+    kept flat there: a parallel kernel takes no tuple inside its arguments' tuples)."""
+    return ShapePack(
+        p.sh_kind,
+        p.sh_nv,
+        p.sh_vert,
+        p.sh_ne,
+        p.sh_edges,
+        p.sh_nf,
+        p.sh_faces,
+        p.sh_normals,
+        p.sh_nh,
+        p.sh_A,
+        p.sh_b,
+    )
 
 
 def step_scratch(q: int, d: int) -> np.ndarray:

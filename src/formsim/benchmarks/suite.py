@@ -584,6 +584,81 @@ def case_network(quick: bool = False) -> dict:
     }
 
 
+# --------------------------------------------------------------------------- world
+
+
+def case_world(quick: bool = False) -> dict:
+    """``simulate_batch`` of 200 runs with a changing world against the same batch with a
+    fixed one (docs/equations.md §11.5-11.7), RK4 at dt 0.01, end to end: moving-crossing
+    (12 s) with its obstacle moving against it standing still; paper-a (30 s) on a
+    proximity graph of range 3 m (links change: located, the step redone) against the
+    complete graph. ``--quick``: 32 runs.
+    """
+    from dataclasses import replace
+
+    import numba
+
+    from ..model.graph import Graph
+    from ..model.obstacles import Obstacle
+    from ..model.world import Proximity, World
+
+    b = 32 if quick else 200
+    base = {"time.method": "rk4", "time.dt": 0.01}
+    crossing = load_scenario("moving-crossing", {**base, "time.t_final": 12.0})
+    ob = crossing.obstacles[0]
+    still = Obstacle(ob.center, ob.radius, ob.detection_radius)
+    paper_a = load_scenario("paper-a", base)
+    n = paper_a.n
+    complete = replace(paper_a, graph=Graph(np.ones((n, n)) - np.eye(n)))
+    pairs = {
+        "moving obstacle": (replace(crossing, obstacles=(still,)), crossing),
+        "proximity graph": (complete, replace(complete, world=World(proximity=Proximity(3.0)))),
+    }
+    rng = np.random.default_rng(np.random.SeedSequence(2015))
+    seconds, results, targets = {}, {}, []
+    match = True
+    for label, (fixed, world) in pairs.items():
+        x0 = fixed.positions + rng.normal(scale=0.3, size=(b, fixed.n, fixed.dim))
+        v0 = fixed.velocities + rng.normal(scale=0.1, size=(b, fixed.n, fixed.dim))
+        for key, sc in (("fixed", fixed), ("world", world)):
+            simulate_batch(sc, x0[:2], v0[:2])  # compile / load the cache
+            t0 = time.perf_counter()
+            results[f"{label}: {key}"] = simulate_batch(sc, x0, v0)
+            seconds[f"{label}: {key}"] = time.perf_counter() - t0
+        check = simulate(world.with_state(x0[b - 1], v0[b - 1]))
+        got = results[f"{label}: world"].x_final[b - 1]
+        want = [check.x[-1]] + ([check.event.x] if check.event is not None else [])
+        match = match and any(bool(np.abs(got - w).max() == 0.0) for w in want)
+        ratio = seconds[f"{label}: world"] / seconds[f"{label}: fixed"]
+        targets.append(
+            target_row(
+                f"simulate_batch of {b} runs, {label} against a fixed world",
+                "<= 2x slower",
+                ratio,
+                f"{ratio:.2f}x ({seconds[f'{label}: world']:.2f} s against "
+                f"{seconds[f'{label}: fixed']:.2f} s)",
+                ratio <= 2.0,
+                f"a changing world's runs go run by run on {numba.get_num_threads()} threads "
+                "(their graph and obstacle centres are written in place), the fixed batch in "
+                "one prange kernel; a proximity graph screens every pair after each step",
+                quick=quick,
+            )
+        )
+    return {
+        "runs": b,
+        "quick_runs": quick,
+        "method": "rk4, dt = 0.01",
+        "threads": numba.get_num_threads(),
+        "seconds": seconds,
+        "answers_match": match,
+        "status_counts": {
+            name: {str(s): int((r.status == s).sum()) for s in np.unique(r.status)}
+            for name, r in results.items()
+        },
+        "targets": targets,
+    }
+
+
 # --------------------------------------------------------------------------- rivals
 
 
@@ -873,6 +948,7 @@ CASES = {
     "pairs": case_pairs,
     "batch": case_batch,
     "network": case_network,
+    "world": case_world,
     "rivals": case_rivals,
     "swarm": case_swarm,
     "cold_start": case_cold_start,
