@@ -512,6 +512,7 @@ def test_status_codes_and_messages_come_from_the_outcomes_table():
         C.EVENT_COINCIDE: "event",
         **{code: "failed" for code in range(C.FAIL_FIXED, C.FAIL_INIT + 1)},
         C.FAIL_HISTORY: "failed",
+        C.FAIL_GRAPHLOG: "failed",
     }
     sc = load_scenario("paper-b")
     ii, ff = np.zeros(C._NI, dtype=np.int64), np.array([1.25, 0.5, 3.75, 0.0])
@@ -533,6 +534,8 @@ def test_status_codes_and_messages_come_from_the_outcomes_table():
         C.FAIL_INIT: "non-finite right-hand side at the initial state (t=0.5 s)",
         C.FAIL_HISTORY: "the delay history (4 steps) ran out at t=0.5 s: the steps within "
         "the longest network.delay outnumber it; loosen time.rtol or shorten network.delay",
+        C.FAIL_GRAPHLOG: "the graph changed more than 4 times by t=0.5 s (links chattering "
+        "at graph.range?): widen graph.hysteresis or shorten time.t_final",
     }
     for code, text in want.items():
         for chord in (0, 1):

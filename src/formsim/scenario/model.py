@@ -813,6 +813,12 @@ def _graph_from_dict(
                 raise ScenarioError(
                     f"{where}.edges", "each edge is [from, to] or [from, to, weight]"
                 )
+            if not g["edges"]:  # most likely a slip; a graph without links says so
+                raise ScenarioError(
+                    f"{where}.edges",
+                    "lists no edge; give [from, to] pairs, or adjacency = all zeros for a "
+                    "graph without links",
+                )
             return Graph.from_edges(n, g["edges"], field=f"{where}.edges", warn=warn)
         if where != "graph" and g.get("kind") == "proximity":
             raise ScenarioError(
