@@ -39,6 +39,7 @@ RUNS = {
     "proximity-range-3": ("proximity-flock", ("graph.range=3",)),
     "moving-paper": ("moving-crossing", ()),
     "moving-cbf": ("moving-crossing", ("protocol.name=paper+cbf",)),
+    "walls": ("docs/examples/walls.toml", ()),
 }
 #: docs/img/<name> <- <out>/<source>
 FIGURES = {
@@ -50,6 +51,7 @@ FIGURES = {
     "world-moving-obstacle.png": "runs/moving-cbf/paths.png",
     "world-moving-paper.png": "runs/moving-paper/paths.png",
     "world-compare-paths.png": "compare/compare_paths.png",
+    "world-walls.png": "runs/walls/paths.png",
 }
 RANGES = (2.5, 3, 3.5, 4, 4.5)
 #: dwell times of switching-union's periodic schedule (s)

@@ -109,7 +109,7 @@ def world_line(report: dict) -> str:
     share = "n/a" if frac is None else f"{100 * frac:.3g}% of the time"
     joint = report["joint"]
     parts = [
-        f"{report['changes']:,} changes",
+        f"{report['changes']:,} change{'' if report['changes'] == 1 else 's'}",
         f"spanning tree {share}",
         f"{joint['count']:,} joint window{'' if joint['count'] == 1 else 's'}"
         + ("" if joint["max_length"] is None else f" (longest {joint['max_length']:.4g} s)"),

@@ -169,7 +169,8 @@ def world_figure(result):
         for ax in (top, bottom):
             ax.axvline(ev.t, color="red", linestyle=":", linewidth=1.2, zorder=0)
     name = getattr(result.scenario, "name", "run")
-    title = f"{name} — graph over time: {report['changes']} changes"
+    k = report["changes"]
+    title = f"{name} — graph over time: {k} change{'' if k == 1 else 's'}"
     if result.status != "ok":
         when = f" at t = {ev.t:.4g} s" if ev is not None else ""
         title += f"\n[{result.status}{when}]"
