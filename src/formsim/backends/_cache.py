@@ -25,8 +25,9 @@ __all__ = ["SOURCES", "sources_stamp", "stamp"]
 _PACKAGE = Path(__file__).resolve().parent.parent
 
 #: Folders (every ``*.py`` in them) and files, relative to the ``formsim`` package, whose
-#: code or constants reach compiled kernels.
-SOURCES = ("backends", "integrate", "model/potentials.py")
+#: code or constants reach compiled kernels (model/shapes.py: the ShapePack the kernels
+#: build, backends/shapes.params_pack).
+SOURCES = ("backends", "integrate", "model/potentials.py", "model/shapes.py")
 
 
 @cache

@@ -1861,7 +1861,8 @@ def _log_change(q, t, i, j, on):
 
 
 @njit(**_HOT)
-def _load_graph(q, p, A):
+def _load_graph(p, A):
+    """The adjacency ``A`` (n, n) into ``p``'s graph arrays (world.load_adjacency)."""
     load_adjacency(
         A,
         p.n,
@@ -1897,7 +1898,7 @@ def _world_start(q, p, y0):
             if d2 <= q.px[PX_ON2]:
                 q.px_on[i, j] = q.px_on[j, i] = True
                 A[i, j] = A[j, i] = q.px[PX_W]
-    _load_graph(q, p, A)
+    _load_graph(p, A)
 
 
 @njit(**_HOT)
@@ -1908,7 +1909,7 @@ def _world_at(q, p, t, flips):
     changed = False
     while q.ptr[P_SW] < q.sw_t.size and q.sw_t[q.ptr[P_SW]] <= t:
         k = q.ptr[P_SW]
-        _load_graph(q, p, q.sw_adj[k])
+        _load_graph(p, q.sw_adj[k])
         _log_change(q, t, -1, k, 0)
         q.ptr[P_SW] = k + 1
         changed = True
@@ -1922,7 +1923,7 @@ def _world_at(q, p, t, flips):
             A[i, j] = A[j, i] = w
             _log_change(q, t, i, j, 1 if on else 0)
         q.ptr[P_PEND] = 0
-        _load_graph(q, p, A)
+        _load_graph(p, A)
         changed = True
     return changed
 
@@ -3095,19 +3096,7 @@ def world_params(p: CompiledParams, q) -> CompiledParams:
         adj_val=np.zeros(cap),
         lc_L=p.lc_L.copy(),
     )
-    load_adjacency(
-        p.adjacency,
-        n,
-        p.adj_ptr,
-        p.adj_idx,
-        p.adj_val,
-        p.adjacency,
-        p.weights,
-        p.awT,
-        p.c2a,
-        p.uniform,
-        p.lc_L if p.lc_L.shape[0] == n else np.zeros((0, 0)),
-    )
+    _load_graph(p, p.adjacency)  # the CSR rows of the initial graph, in place
     return p
 
 
