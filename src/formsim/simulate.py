@@ -19,7 +19,7 @@ from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
 from .model.network import SNAP, check_network_work, network_active, network_plan
-from .model.world import GraphLog, World, graph_changes, proximity_adjacency, world_active
+from .model.world import GraphLog, graph_changes, proximity_adjacency, world_active
 from .protocols import CBFFilter, Saturated
 from .results import BatchResult, EventInfo, Result
 from .scenario import Scenario
@@ -296,43 +296,6 @@ def graph_log(scenario: Scenario, q, t_end: float) -> GraphLog | None:
     return GraphLog(np.array(times), np.stack(mats), float(t_end), ev)
 
 
-def _world_series(scenario, t, x, v, log: GraphLog) -> Series:
-    """The series with the graph in force at each sample (right-continuous): the samples
-    split where the graph changes, each part on its own graph."""
-    from dataclasses import replace
-
-    from .backends.series import series_compiled
-    from .model.graph import Graph
-
-    k = np.searchsorted(log.times, t, side="right") - 1
-    parts = []
-    for g in np.unique(k):
-        idx = np.flatnonzero(k == g)
-        sc = replace(scenario, graph=Graph(log.adjacency[g], warn=False), world=World())
-        parts.append(series_compiled(sc, t[idx], x[idx], v[idx]))
-    return _concat_series(parts)
-
-
-def _concat_series(parts: list) -> Series:
-    """:class:`Series` parts in time order, joined."""
-    import dataclasses
-
-    if len(parts) == 1:
-        return parts[0]
-    fields = {}
-    for f in dataclasses.fields(parts[0]):
-        vals = [getattr(s, f.name) for s in parts]
-        if isinstance(vals[0], dict):
-            fields[f.name] = {key: np.concatenate([s[key] for s in vals]) for key in vals[0]}
-        elif vals[0] is None:
-            fields[f.name] = None
-        else:
-            fields[f.name] = np.concatenate(vals)
-    if all(s.u is s.u_nominal for s in parts):
-        fields["u"] = fields["u_nominal"]
-    return Series(**fields)
-
-
 def _network_series(scenario, ideal: Series, t, x, v, q) -> Series:
     """``ideal`` (the series of the states, with the ideal inputs) with the inputs the run
     applied: each agent's from its known states (§11). ``dV/dt`` stays exact: it is
@@ -404,10 +367,12 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str, network=No
 
         if _compiled_series.supported(scenario):
             log = graph_log(scenario, network[1], float(t[-1])) if network else None
-            if log is not None:  # the graph in force at each sample (§11.5-11.6)
-                return _world_series(scenario, t, x, v, log)
+            # with a changing graph, each sample on the graph in force then (§11.5-11.6)
+            graphs = None if log is None else (log.times, log.adjacency)
             flags = np.zeros(t.shape[0], dtype=bool)
-            series = _compiled_series.series_compiled(scenario, t, x, v, infeasible=flags)
+            series = _compiled_series.series_compiled(
+                scenario, t, x, v, infeasible=flags, graphs=graphs
+            )
             if isinstance(protocol, CBFFilter):
                 protocol.infeasible += int(flags.sum())
             if network is not None and network_active(scenario):

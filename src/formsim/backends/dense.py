@@ -3085,6 +3085,12 @@ def world_params(p: CompiledParams, q) -> CompiledParams:
     them in place (:func:`formsim.backends.world.load_adjacency`)."""
     if q.sw_t.size == 0 and q.px.size == 0:
         return p
+    return graph_capacity(p)
+
+
+def graph_capacity(p: CompiledParams) -> CompiledParams:
+    """``p`` with copies of its graph arrays, the CSR rows sized for every pair, holding
+    ``p``'s graph (:func:`world_params`; the series of a changing graph)."""
     n = p.n
     cap = max(n * n, 1)
     p = p._replace(

@@ -53,10 +53,12 @@ from .dense import (
     WS_CN,
     _formation_block,
     _law_range,
+    _load_graph,
     _net_apply,
     _obs_d2,
     _view,
     _workspace,
+    graph_capacity,
     params_from_scenario,
 )
 from .dense import _rhs_ws as _rhs
@@ -399,6 +401,25 @@ def _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside):
     _samples(0, t.size, t, Y, p, ws, out, mean, terms, unom, uapp, scal, clear, inside, True)
 
 
+@njit(nogil=True, **_JIT)
+def _series_graphs(t, Y, p, gt, gA, terms, unom, uapp, scal, clear, inside):
+    """Every sample of one run whose graph changes (§11.5-11.6): before each sample the
+    graph in force then, ``gA[g]`` on ``[gt[g], gt[g + 1])`` (right-continuous), is loaded
+    into ``p`` (its graph arrays sized for any graph, ``dense.graph_capacity``)."""
+    ws = _workspace(p)
+    out = np.empty(Y.shape[1])
+    mean = np.empty(p.d)
+    g = -1
+    for k in range(t.size):
+        h = g
+        while h + 1 < gt.size and gt[h + 1] <= t[k]:
+            h += 1
+        if h != g and h >= 0:
+            _load_graph(p, gA[h])
+        g = h
+        _sample(t[k], Y[k], p, ws, out, mean, terms, k, unom, uapp, k, scal, clear, inside, k)
+
+
 @njit(parallel=True, **_JIT)
 def _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, nchunks):
     """Every sample of one run, ``prange`` over chunks of samples (a workspace each)."""
@@ -438,7 +459,7 @@ def _threads(work: int) -> int:
     return max(1, min(work, 2 * nth))
 
 
-def series_compiled(scenario, t, x, v, params=None, infeasible=None):
+def series_compiled(scenario, t, x, v, params=None, infeasible=None, graphs=None):
     """The :class:`formsim.metrics.Series` of stored samples, compiled.
 
     Parameters
@@ -452,6 +473,9 @@ def series_compiled(scenario, t, x, v, params=None, infeasible=None):
     infeasible : ndarray of bool, shape (T,), optional
         Filled with whether the CBF filter was infeasible at each sample (as
         ``CBFFilter.infeasible`` counts them; all False without ``+cbf``).
+    graphs : (times (K,), adjacency (K, n, n)), optional
+        The graph over time (a :class:`~formsim.model.world.GraphLog`'s): each sample is
+        evaluated on the graph in force at its time, in one compiled pass.
 
     Returns
     -------
@@ -477,7 +501,12 @@ def series_compiled(scenario, t, x, v, params=None, infeasible=None):
     # moving obstacles keep their centres in p (dense._move), shapes their scratch: one
     # thread per parameter set
     still = p.moving_on is None and p.sh_of.size == 0
-    if still and T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
+    if graphs is not None:
+        gt = np.ascontiguousarray(graphs[0], dtype=np.float64)
+        gA = np.ascontiguousarray(graphs[1], dtype=np.float64)
+        p = graph_capacity(p)
+        _series_graphs(t, Y, p, gt, gA, terms, unom, uapp, scal, clear, inside)
+    elif still and T * n * n >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
         _series_par(t, Y, p, terms, unom, uapp, scal, clear, inside, _threads(T))
     else:
         _series_serial(t, Y, p, terms, unom, uapp, scal, clear, inside)
