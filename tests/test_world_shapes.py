@@ -141,3 +141,38 @@ def test_shape_built_in_python_equals_the_table():
     a = formsim.simulate(_wall(t_final=6.0))
     b = formsim.simulate(dataclasses.replace(built, time=a.scenario.time))
     assert np.array_equal(a.x, b.x)
+
+
+def test_shapes_refused_where_the_engine_would_ignore_them():
+    """A generator of obstacles draws balls, and the sparse engine knows only balls: a
+    shape key there is refused by name, never silently dropped."""
+    import tomllib
+
+    data = tomllib.loads(WALL)
+    gen = {"count": 3, "region": [[20.0, -5.0], [30.0, 5.0]], "radius": 0.5}
+    data["obstacles"] = [{**gen, "detection_radius": 1.0, "shape": "box", "size": [1, 1]}]
+    with pytest.raises(formsim.FormsimError, match=r"obstacles\[0\]\.shape"):
+        scenario_from_dict(data)
+    swarm = {
+        "name": "s",
+        "time": {"t_final": 1.0, "dt": 0.1, "method": "rk4"},
+        "agents": {
+            "count": 1001,
+            "dim": 2,
+            "seed": 1,
+            "positions": {"box": [[-60, -60], [60, 60]]},
+        },
+        "graph": {"knn": 4},
+        "formation": {"shape": "grid", "side": 3.0, "pairs": "graph"},
+        "obstacles": [WALL_SEGMENT],
+    }
+    with pytest.raises(formsim.FormsimError, match=r"obstacles\[0\]\.shape"):
+        scenario_from_dict(swarm)
+
+
+WALL_SEGMENT = {
+    "shape": "segment",
+    "points": [[100.0, -3.0], [100.0, 3.0]],
+    "radius": 0.25,
+    "detection_radius": 3.0,
+}

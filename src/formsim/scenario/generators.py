@@ -154,6 +154,13 @@ def generate_obstacles(spec: dict, where: str, dim: int, positions: np.ndarray):
             raise ScenarioError(
                 f"{where}.{key}", "does not apply with count (the generator draws the centres)"
             )
+    for key in ("shape", "points", "size", "angle"):
+        if key in spec:
+            raise ScenarioError(
+                f"{where}.{key}",
+                "does not apply with count (the generator draws balls); give a shape its "
+                "own [[obstacles]] entry",
+            )
     for key in ("velocity", "path"):
         if key in spec:
             raise ScenarioError(

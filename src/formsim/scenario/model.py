@@ -1582,7 +1582,7 @@ def _check_sparse_still(gsec: dict, obs_list: list) -> None:
     if gsec.get("kind") == "proximity":
         raise ScenarioError("graph.kind", f"('proximity') is not supported: {why}")
     for k, ob in enumerate(obs_list):
-        for key in ("velocity", "path"):
+        for key in ("velocity", "path", "shape"):
             if isinstance(ob, dict) and key in ob:
                 raise ScenarioError(f"obstacles[{k}].{key}", f"is not supported: {why}; remove it")
 
