@@ -273,7 +273,9 @@ def graph_log(scenario: Scenario, q, t_end: float) -> GraphLog | None:
         a = proximity_adjacency(scenario.positions, prox)
     else:
         a = np.array(scenario.graph.adjacency, dtype=float)
-    count = int(q.ptr[5])
+    from .backends.world import P_LOG
+
+    count = int(q.ptr[P_LOG])
     lt, le = q.log_t[:count], q.log_e[:count]
     times, mats, events = [0.0], [a.copy()], []
     for e in range(count):
