@@ -59,6 +59,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from ..errors import FormsimWarning
 from .atomic import atomic_write
+from .geometry import fit_rotation, formation_edges, shape_outline
 
 __all__ = [
     "FIGURES",
@@ -68,6 +69,8 @@ __all__ = [
     "agent_colors",
     "agent_labels",
     "formation_edges",
+    "fit_rotation",
+    "shape_outline",
 ]
 
 FIGURES = ("positions", "velocities", "paths", "distances", "controls", "lyapunov")
@@ -119,33 +122,6 @@ def agent_labels(n: int) -> list[str]:
     (The paper numbers from 1: its Agent k is formsim's agent k-1.)
     """
     return [f"agent {i}" for i in range(n)]
-
-
-def formation_edges(distances: np.ndarray, rtol: float = 0.01) -> np.ndarray:
-    """The pairs that outline the desired formation: each agent to its nearest neighbours.
-
-    A pair ``(i, j)`` is an edge if ``h_ij`` is within ``rtol`` of the smallest
-    desired distance of ``i`` or of ``j``: the sides of a square (not its
-    diagonals), all six edges of a tetrahedron, the neighbours of a grid.
-
-    Parameters
-    ----------
-    distances : ndarray, shape (n, n)
-        The desired distances ``h``.
-
-    Returns
-    -------
-    ndarray of int, shape (E, 2)
-        Pairs ``i < j`` (from 0).
-    """
-    h = np.asarray(distances, dtype=float)
-    n = h.shape[0]
-    if n < 2:
-        return np.zeros((0, 2), dtype=int)
-    off = np.where(np.eye(n, dtype=bool), np.inf, h)
-    near = off <= (1.0 + rtol) * off.min(axis=1, keepdims=True)
-    i, j = np.nonzero(np.triu(near | near.T, 1))
-    return np.column_stack([i, j])
 
 
 # -- entry points -----------------------------------------------------------
@@ -565,9 +541,8 @@ def _fit_formation(points: np.ndarray, x: np.ndarray) -> np.ndarray:
     """The desired formation placed on ``x`` ``(n, d)`` by least squares (rotation,
     reflection and translation; the distances ``h`` fix neither)."""
     p = points - points.mean(axis=0)
-    c = x.mean(axis=0)
-    u, _, vt = np.linalg.svd(p.T @ (x - c))
-    return p @ (u @ vt) + c
+    rot, c = fit_rotation(p, x)
+    return p @ rot + c
 
 
 def _snapshot_indices(t: np.ndarray, snapshots) -> np.ndarray:
@@ -602,24 +577,6 @@ def _obstacle_reach(ob, t: np.ndarray) -> np.ndarray:
     if not ob.moving:
         return ob.center[None]
     return obstacle_track(ob, float(t[0]), float(t[-1]))[1]
-
-
-def shape_outline(ob, c, dims, radius: float) -> np.ndarray:
-    """The outline ``(K, 2)`` in the plane ``dims`` of an obstacle's core (a shape, §7)
-    at centre ``c`` (already in ``dims``) grown by ``radius``: the convex hull of the
-    projected vertices, each with a 48-gon of that radius (the Minkowski sum, to within
-    0.2 % of the radius)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    pts = ob.shape.vertices[:, list(dims)] + np.asarray(c)
-    if radius > 0:
-        ang = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
-        ring = radius * np.c_[np.cos(ang), np.sin(ang)]
-        pts = (pts[:, None, :] + ring[None, :, :]).reshape(-1, 2)
-    try:
-        return pts[ConvexHull(pts).vertices]
-    except (QhullError, ValueError):  # a bare segment, or a flat projection: its points
-        return pts
 
 
 def _obstacle_patch(c, ob, dims, radius: float, **kw):
