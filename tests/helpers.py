@@ -83,3 +83,15 @@ def assert_all_finite(r: fs.Result) -> None:
             assert all(math.isfinite(x) for x in val), key
         elif val is not None:
             assert math.isfinite(val), key
+
+
+def cli(argv, capsys) -> tuple[int, str, str]:
+    """``formsim ARGV`` in this process: (exit code, stdout, stderr)."""
+    import pytest
+
+    from formsim.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(list(map(str, argv)))
+    out, err = capsys.readouterr()
+    return exc.value.code, out, err

@@ -26,6 +26,7 @@ EVERY_COMMAND = {
     "sweep",
     "tune",
     "validate",
+    "view",
 }
 HEAVY = ("optuna", "dask", "distributed", "matplotlib")
 CLI_DIR = Path(formsim.cli.__file__).parent

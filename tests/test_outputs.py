@@ -23,6 +23,7 @@ from formsim.outputs.atomic import FreshDir, atomic_write
 from formsim.outputs.files import write_run
 from formsim.scenario import builtin_text, load_scenario
 from formsim.simulate import simulate
+from helpers import cli
 
 UNICODE_NAME = "編隊 café"
 # the module (formsim.simulate, the attribute, is the function it exports)
@@ -51,14 +52,6 @@ def snapshot(folder) -> dict:
     return {
         str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
     }
-
-
-def cli(argv, capsys) -> tuple[int, str, str]:
-    """``formsim ARGV`` in this process: (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as exc:
-        main(list(map(str, argv)))
-    out, err = capsys.readouterr()
-    return exc.value.code, out, err
 
 
 def no_simulation(*args, **kwargs):
@@ -105,6 +98,7 @@ def test_a_folder_with_foreign_files_is_refused_without_force(tmp_path, monkeypa
     code, _, err = cli(["run", scenario, "--out", out, "--no-plots", "--force"], capsys)
     assert code == 0, err
     assert sorted(p.name for p in out.iterdir()) == [
+        "replay.html",
         "scenario.toml",
         "summary.json",
         "trajectory.csv",
@@ -136,6 +130,7 @@ def test_a_rerun_keeps_no_stale_figures(short_run, other_run, tmp_path):
         (out / stale).write_bytes(b"old figure")
     write_run(other_run, out, plots=False)
     assert sorted(p.name for p in out.iterdir()) == [
+        "replay.html",
         "scenario.toml",
         "summary.json",
         "trajectory.csv",

@@ -286,6 +286,8 @@ def test_cli_run_writes_bounded_outputs(tmp_path):
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) - 1 == 200 * 11  # the seeded 200-agent sample at the 11 samples
     assert {p.name for p in out.iterdir()} >= {"paths.png", "errors.png", "trajectory.npz"}
+    # the replay of 2,000 agents: every one at each of the 11 samples, under 20 MB
+    assert (out / "replay.html").stat().st_size < 20_000_000
 
 
 # -- the series of a sparse run: compiled pass, numpy twin, dense protocol ------------------

@@ -224,6 +224,30 @@ class Result:
 
         return to_xarray(self)
 
+    def to_html(self, path=None):
+        """The interactive replay page of this run (:mod:`formsim.outputs.replay`): one
+        self-contained HTML file that works offline.
+
+        Parameters
+        ----------
+        path : str or Path, optional
+            Where to write it. Without it the page is returned as a string.
+
+        Returns
+        -------
+        Path or str
+            The path written, or the page.
+        """
+        from .outputs.replay import replay_html, write_replay
+
+        return replay_html(self) if path is None else write_replay(self, path)
+
+    def _repr_html_(self) -> str:
+        """Jupyter shows the replay inline, in an ``<iframe srcdoc>``."""
+        from .outputs.replay import iframe_html
+
+        return iframe_html(self)
+
     def __repr__(self) -> str:
         return (
             f"Result(scenario={getattr(self.scenario, 'name', '?')!r}, "

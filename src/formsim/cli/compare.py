@@ -28,6 +28,7 @@ COMPARE_OUTPUTS = (
     "compare.md",
     "compare.tex",
     "compare_runs.csv",
+    "compare.html",
     "compare_*.png",
     "compare-*.toml",
     "tune-*",
@@ -113,6 +114,11 @@ INIT_HELP = (
     help="Random starts per tuning trial (default: the scenario's own state).",
 )
 @click.option("--latex", is_flag=True, help="Also write compare.tex (booktabs tables).")
+@click.option(
+    "--no-html",
+    is_flag=True,
+    help="Skip compare.html, the runs replayed on one timeline (written without --samples).",
+)
 @no_plots_option()
 @force_option()
 def compare(
@@ -130,6 +136,7 @@ def compare(
     objective,
     tune_samples,
     latex,
+    no_html,
     no_plots,
     force,
 ):
@@ -182,14 +189,17 @@ def compare(
                 statuses = [r.status for r in comp.results.values()]
             else:
                 statuses = [s for b in comp.batches.values() for s in b.status]
-        rows = study.write_comparison(comp, Path(tmp), plots=not no_plots, latex=latex)
+        rows = study.write_comparison(
+            comp, Path(tmp), plots=not no_plots, latex=latex, html=not no_html
+        )
     if plain or comp.results is not None:
         for line in study.table_lines(rows):
             echo(line)
     else:
         md = (Path(out) / "compare.md").read_text("utf-8")
         echo("## Results" + md.split("## Results", 1)[1].split("## Parameters", 1)[0].rstrip())
-    echo(f"written to {out}/compare.csv, compare.md")
+    html = not no_html and (plain or comp.results is not None)
+    echo(f"written to {out}/compare.csv, compare.md" + (", compare.html" if html else ""))
     sys.exit(EXIT_OK if all(s == "ok" for s in statuses) else EXIT_EVENT)
 
 

@@ -38,6 +38,7 @@ COMMANDS = {
     "sweep": "sweep:sweep",
     "tune": "tune:tune",
     "validate": "validate:validate",
+    "view": "view:view",
 }
 """Command name -> ``module:attribute``, the module relative to this package."""
 

@@ -65,8 +65,15 @@ def parse_gif_size(text: str | None) -> tuple[int, int] | None:
     help="Also write <figure>.pgf.csv beside each figure: the data it plots, for pgfplots "
     "(docs/outputs.md).",
 )
+@click.option(
+    "--no-html",
+    is_flag=True,
+    help="Skip replay.html, the interactive replay page (formsim view builds it later).",
+)
 @force_option()
-def run(scenario, out, sets, no_plots, animate, gif_size, gif_fps, gif_trail, pgfplots, force):
+def run(
+    scenario, out, sets, no_plots, animate, gif_size, gif_fps, gif_trail, pgfplots, no_html, force
+):
     """Simulate SCENARIO (a built-in name or a .toml path; default paper-b)."""
     gif = {"size": parse_gif_size(gif_size), "fps": gif_fps, "trail": gif_trail}
     gif = {k: v for k, v in gif.items() if v is not None}
@@ -83,7 +90,14 @@ def run(scenario, out, sets, no_plots, animate, gif_size, gif_fps, gif_trail, pg
 
         check_pgfplots(sc, "--pgfplots")
     result = run_one(
-        sc, Path(out), not no_plots, animate, force=force, animation=gif, pgfplots=pgfplots
+        sc,
+        Path(out),
+        not no_plots,
+        animate,
+        force=force,
+        animation=gif,
+        pgfplots=pgfplots,
+        html=not no_html,
     )
     # The exit status follows `status`, not `outcome`: a run that reached t_final exits 0
     # whether or not it formed (`not formed`, `trapped`), as before outcomes existed;
@@ -148,11 +162,13 @@ def run_one(
     force: bool = False,
     animation: dict | None = None,
     pgfplots: bool = False,
+    html: bool = True,
 ):
     """Simulate the scenario ``sc``, write its outputs as the folder ``out`` and, unless
     ``quiet``, print its metrics, one per line with units; returns the
     :class:`~formsim.Result`. ``pgfplots``: also the figures' data as CSV
-    (:mod:`formsim.outputs.pgfplots`).
+    (:mod:`formsim.outputs.pgfplots`); ``html``: also ``replay.html``
+    (:mod:`formsim.outputs.replay`).
 
     ``out`` is checked (and a fresh folder beside it made) before the simulation
     starts, and replaced whole once every output is written (docs/outputs.md).
@@ -165,7 +181,13 @@ def run_one(
         with progress_bar(sc.time.t_final, f"simulating {sc.name}") as update:
             result = simulate(sc, progress=update)
         write_run_into(
-            result, tmp, plots=plots, animate=animate, animation=animation, pgfplots=pgfplots
+            result,
+            tmp,
+            plots=plots,
+            animate=animate,
+            animation=animation,
+            pgfplots=pgfplots,
+            html=html,
         )
     if not quiet:
         m = result.metrics
@@ -203,5 +225,5 @@ def run_one(
             f"  solver {st['method']} ({st['backend']}): {st['nsteps']} steps, "
             f"{st['nfev']} evaluations, wall {st['wall_time']:.3f} s{note}"
         )
-        echo(f"  outputs in {out}/")
+        echo(f"  outputs in {out}/" + (f" (replay: {out / 'replay.html'})" if html else ""))
     return result

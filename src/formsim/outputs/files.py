@@ -40,6 +40,7 @@ RUN_OUTPUTS = (
     "*.svg",
     "*.pgf.csv",
     "animation.gif",
+    "replay.html",
 )
 """Glob patterns of the names :func:`write_run` writes (an existing folder holding
 anything else is not replaced without ``force``)."""
@@ -211,6 +212,7 @@ def write_run(
     force: bool = False,
     animation: dict | None = None,
     pgfplots: bool = False,
+    html: bool = True,
 ) -> list[Path]:
     """Write every output of one run as the folder ``out_dir``, replacing it whole.
 
@@ -234,6 +236,8 @@ def write_run(
     pgfplots : bool
         Also write ``<kind>.pgf.csv``, the data of each standard figure
         (:mod:`formsim.outputs.pgfplots`); not for a scenario stored sparsely.
+    html : bool
+        Write ``replay.html``, the interactive replay (:mod:`formsim.outputs.replay`).
 
     Returns
     -------
@@ -243,7 +247,13 @@ def write_run(
     fresh = FreshDir(out_dir, RUN_OUTPUTS, force=force, option="out_dir")
     with fresh as tmp:
         written = write_run_into(
-            result, tmp, plots=plots, animate=animate, animation=animation, pgfplots=pgfplots
+            result,
+            tmp,
+            plots=plots,
+            animate=animate,
+            animation=animation,
+            pgfplots=pgfplots,
+            html=html,
         )
     return [fresh.target / p.relative_to(tmp) for p in written]
 
@@ -256,6 +266,7 @@ def write_run_into(
     animate: bool = False,
     animation: dict | None = None,
     pgfplots: bool = False,
+    html: bool = True,
 ) -> list[Path]:
     """Write every output of one run into the folder ``out_dir``, file by file.
 
@@ -331,4 +342,8 @@ def write_run_into(
         gif = out / "animation.gif"
         save_animation(result, gif, **(animation or {}))
         written.append(gif)
+    if html:  # the interactive replay: one self-contained page
+        from .replay import write_replay
+
+        written.append(write_replay(result, out / "replay.html"))
     return written

@@ -761,10 +761,12 @@ def _csv_value(v):
 
 
 def write_comparison(
-    comparison, out: Path, *, plots: bool = True, latex: bool = False
+    comparison, out: Path, *, plots: bool = True, latex: bool = False, html: bool = True
 ) -> list[dict]:
     """Write ``compare.csv``, ``compare.md``, ``compare-<protocol>.toml`` and figures (and
-    ``compare.tex`` with ``latex``); return the table's rows.
+    ``compare.tex`` with ``latex``, and ``compare.html`` with ``html`` where the comparison
+    holds one run per protocol: every protocol on one synced timeline); return the
+    table's rows.
 
     ``comparison`` is a :class:`Comparison`, or ``{name: Result}`` from :func:`compare`.
     """
@@ -899,6 +901,16 @@ def write_comparison(
     elif plots:
         text += ["![convergence](compare_convergence.png)", ""]
         _sample_figure(comp, out)
+    if html and comp.results is not None:
+        from ..outputs.replay import write_compare
+
+        write_compare(
+            list(comp.results.values()),
+            out / "compare.html",
+            labels=list(comp.results),
+            title=sc.name,
+        )
+        text += ["The runs replayed on one timeline: [compare.html](compare.html).", ""]
     (out / "compare.md").write_text("\n".join(text), encoding="utf-8")
     if latex:
         (out / "compare.tex").write_text("\n".join(tex), encoding="utf-8")
