@@ -205,8 +205,12 @@ def test_outputs_summary_and_manifest(tmp_path):
         "km.png",
         "heatmap_success_rate.png",
         "heatmap_convergence_median.png",
+        "summary.html",
     ):
         assert (out / name).stat().st_size > 0
+    page = (out / "summary.html").read_text("utf-8")
+    assert "default-src 'none'" in page and page.count("<rect") >= 4 + 20  # cells, colour bar
+    assert "formed" in page and "Wilson 95 %" in page
     assert not (out / "summary.tex").exists()  # only with latex=True
     summ = summarize(table, ["protocol.a", "protocol.beta"])
     conv = np.array(table["convergence_time"].to_pylist(), dtype=float)

@@ -183,8 +183,9 @@ def sweep(
             f"(+{stats.setup_s:.2f} s to start){rate}"
         )
     written = "summary.md, summary.csv"
-    if (Path(out) / "paired.csv").exists():
-        written += ", paired.csv"
+    for extra in ("paired.csv", "summary.html"):
+        if (Path(out) / extra).exists():
+            written += f", {extra}"
     echo(f"  results in {Path(out)}/ (parts/, manifest.json, {written})")
 
 

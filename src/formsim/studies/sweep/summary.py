@@ -327,6 +327,7 @@ def write_summary(
         images.append(_km_figure(table, plan, out))
         if len(_dims(plan)) == 2 and summ.num_rows == plan.n_points:
             images += _heatmaps(summ, plan, out)
+            written.append(_heatmap_page(summ, plan, out))
     written += images
     lines = _header(table, plan, manifest or {})
     head, rows = _summary_rows(summ, keys)
@@ -550,3 +551,93 @@ def _heatmaps(summ, plan: SweepPlan, out: Path) -> list[Path]:
         atomic_write(path, lambda f, fig=fig: fig.savefig(f, format="png", dpi=110))
         paths.append(path)
     return paths
+
+
+def _heatmap_page(summ, plan: SweepPlan, out: Path) -> Path:
+    """``summary.html``: the success rate over the two grid axes as one self-contained page
+    (an inline SVG, viridis, no script; the page's CSP forbids every request), each cell
+    with its counts, Wilson interval and Kaplan-Meier median on hover (its ``<title>``)."""
+    import html
+
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    from ...outputs.replay import CSP
+
+    (l0, t0), (l1, t1) = _dims(plan)
+    rows = summ.to_pylist()
+    cw, ch, left, top = 64, 34, 150, 40
+    width, height = left + cw * len(t1) + 140, top + ch * len(t0) + 90
+    cmap = colormaps["viridis"]
+    cells = []
+    for k, r in enumerate(rows):
+        i, j = divmod(k, len(t1))
+        x, y = left + j * cw, top + (len(t0) - 1 - i) * ch  # first value at the bottom
+        rate = r.get("success_rate")
+        if rate is None:
+            fill, text, ink = "#cccccc", "n/a", "#000"
+        else:
+            fill = to_hex(cmap(rate))
+            text, ink = f"{rate:.2f}", "#fff" if rate < 0.5 else "#000"
+        med = r.get("convergence_km_median")
+        iv = (
+            "n/a"
+            if rate is None
+            else f"{100 * rate:.1f} % [{100 * r['success_low']:.1f}, {100 * r['success_high']:.1f}]"
+        )
+        tip = (
+            f"point {r['point']}: {l0} = {t0[i]}, {l1} = {t1[j]}\n"
+            f"formed {r['success']} of {r['runs']}: {iv} (Wilson 95 %)\n"
+            f"trapped {r['trapped']}, collision {r['collision']}, diverged {r['diverged']}\n"
+            f"KM median convergence time: {'-' if med is None else f'{med:.4g} s'}"
+        )
+        cells.append(
+            f'<g><title>{html.escape(tip)}</title><rect x="{x}" y="{y}" width="{cw}" '
+            f'height="{ch}" fill="{fill}" stroke="#fff"/><text x="{x + cw / 2}" '
+            f'y="{y + ch / 2 + 4}" fill="{ink}" text-anchor="middle">{text}</text></g>'
+        )
+    ticks = [
+        f'<text x="{left + j * cw + cw / 2}" y="{top + ch * len(t0) + 16}" '
+        f'text-anchor="middle">{html.escape(v)}</text>'
+        for j, v in enumerate(t1)
+    ]
+    ticks += [
+        f'<text x="{left - 6}" y="{top + (len(t0) - 1 - i) * ch + ch / 2 + 4}" '
+        f'text-anchor="end">{html.escape(v)}</text>'
+        for i, v in enumerate(t0)
+    ]
+    bar = "".join(
+        f'<rect x="{left + cw * len(t1) + 30}" y="{top + (1 - (q + 1) / 20) * ch * len(t0)}" '
+        f'width="14" height="{ch * len(t0) / 20 + 0.5}" fill="{to_hex(cmap((q + 0.5) / 20))}"/>'
+        for q in range(20)
+    )
+    bx = left + cw * len(t1) + 50
+    bar += f'<text x="{bx}" y="{top + 10}">1</text>'
+    bar += f'<text x="{bx}" y="{top + ch * len(t0)}">0</text>'
+    svg = (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+        'font-family="sans-serif" font-size="12">'
+        f'<text x="{left}" y="22" font-size="14">success rate (outcome formed)</text>'
+        + "".join(cells)
+        + "".join(ticks)
+        + bar
+        + f'<text x="{left + cw * len(t1) / 2}" y="{top + ch * len(t0) + 40}" '
+        f'text-anchor="middle">{html.escape(l1)}</text>'
+        f'<text x="16" y="{top + ch * len(t0) / 2}" '
+        f'transform="rotate(-90 16 {top + ch * len(t0) / 2})" text-anchor="middle">'
+        f"{html.escape(l0)}</text></svg>"
+    )
+    page = (
+        '<!doctype html>\n<html lang="en"><head><meta charset="utf-8">'
+        f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
+        f"<title>formsim sweep: {html.escape(str(plan.source))}</title></head>"
+        '<body style="font-family:sans-serif;margin:16px">'
+        f'<h1 style="font-size:16px">formsim sweep of {html.escape(str(plan.source))}</h1>'
+        f"<p>{summ.num_rows} grid points; hover a cell for its counts, the Wilson 95 % "
+        "interval of its success rate and its Kaplan-Meier median convergence time "
+        "(summary.md has the full table).</p>"
+        f"{svg}</body></html>\n"
+    )
+    path = out / "summary.html"
+    atomic_write(path, page.encode("utf-8"))
+    return path
