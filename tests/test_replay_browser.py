@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from formsim.outputs.replay import frame_indices, write_compare, write_replay
-from formsim.scenario import load_scenario
+from formsim.scenario import builtin_names, load_scenario
 from formsim.simulate import simulate
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")
@@ -273,6 +273,38 @@ def test_compare_html_syncs_the_runs_on_one_timeline(browser, tmp_path):
         assert p.page.locator("#stage canvas").count() == 1
         p.js("() => window.formsim.overlay(false)")
         assert p.page.locator("#stage canvas").count() == 2
+        assert p.js("() => window.formsim.errors") == []
+    finally:
+        p.close()
+
+
+#: Built-ins made small enough for a quick page: the large swarm as test_swarm.py scales it.
+SMALL = {
+    "swarm-100k": {
+        "agents.count": 2000,
+        "obstacles[0].count": 20,
+        "obstacles[0].region": [[-44.0, -44.0], [44.0, 44.0]],
+        "time.t_final": 0.05,
+    }
+}
+
+
+@pytest.mark.parametrize("name", builtin_names())
+def test_every_builtin_page_draws_without_error(browser, tmp_path, name):
+    """Every built-in scenario (its first seconds) replays with no error: moving
+    obstacles, shapes, switching and proximity graphs, networks, 3-D, 2,000 agents."""
+    sc = load_scenario(name)
+    over = SMALL.get(name, {"time.t_final": min(sc.time.t_final, 3.0)})
+    r = simulate(load_scenario(name, over))
+    p = Page(browser, write_replay(r, tmp_path / "replay.html"))
+    try:
+        assert p.requests == [p.url] and p.console == [], p.console
+        frames = p.js("() => window.formsim.frames")
+        for f in (0, frames // 2, frames - 1):
+            p.js("(i) => window.formsim.setFrame(i)", f)
+        for layer in p.js("() => Object.keys(window.formsim.layers)"):
+            p.js("(n) => window.formsim.setLayer(n, true)", layer)
+        p.js("() => window.formsim.setFrame(1)")
         assert p.js("() => window.formsim.errors") == []
     finally:
         p.close()

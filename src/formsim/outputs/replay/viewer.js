@@ -1015,7 +1015,7 @@
   function metricsLine(r) {
     const m = r.metrics || {}, parts = [];
     const put = (k, label, unit) => { if (k in m) parts.push(label + " " + (m[k] == null ? "never" : fmt(m[k], 4) + (unit ? " " + unit : ""))); };
-    put("convergence_time", "converged at", "s");
+    if ("convergence_time" in m) parts.push(m.convergence_time == null ? "never converged" : "converged at " + fmt(m.convergence_time, 4) + " s");
     put("formation_error", "final formation error", "m");
     put("min_agent_distance", "closest agents", "m");
     put("min_obstacle_clearance", "least clearance", "m");
