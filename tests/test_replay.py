@@ -259,3 +259,33 @@ def test_view_refuses_a_trajectory_of_another_scenario(short, tmp_path, capsys):
     (out / "scenario.toml").write_text(load_scenario("octahedron-3d").to_toml(), "utf-8")
     code, _, err = cli(["view", out], capsys)
     assert code == 2 and "are not of one run" in err and err.count("\n") == 1
+
+
+def test_a_damaged_summary_or_graph_log_is_named_not_fatal(short, tmp_path):
+    from formsim.outputs.files import write_run
+
+    out = tmp_path / "out"
+    write_run(short, out, plots=False, html=False)
+    for text in ("[1, 2]", "{", '{"event": {"t": "soon"}, "metrics": {"trapped_intervals": 3}}'):
+        (out / "summary.json").write_text(text, "utf-8")
+        data = payload(view_of_folder(out))
+        assert data["status"] == "unknown" and data["event"] is None
+        assert any("summary.json" in note for note in data["notes"]), text
+
+
+def test_a_trajectory_with_a_bad_term_keeps_the_rest(short, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    np.savez(
+        out / "trajectory.npz",
+        t=short.t,
+        x=short.x,
+        v=short.v,
+        u=short.u,
+        u_formation=short.u_terms["formation"],
+        u_broken=np.zeros(3),
+        lyapunov=np.full(short.t.shape, np.nan),
+    )
+    data = payload(view_of_folder(out))
+    assert list(data["terms"]) == ["formation"] and data["series"]["lyapunov"] is None
+    assert any("u_broken" in n for n in data["notes"]) and any("V" in n for n in data["notes"])

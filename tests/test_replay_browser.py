@@ -308,3 +308,37 @@ def test_every_builtin_page_draws_without_error(browser, tmp_path, name):
         assert p.js("() => window.formsim.errors") == []
     finally:
         p.close()
+
+
+@pytest.mark.parametrize(("T", "n", "d"), [(1, 3, 2), (5, 2, 1), (5, 3, 4), (3, 1, 3)])
+def test_odd_runs_draw_without_error(browser, tmp_path, T, n, d):
+    """One sample, 1-D, 4-D (the first three coordinates drawn), one agent: a bare
+    trajectory (no scenario) of each replays without error."""
+    from formsim.outputs.replay import RunView
+
+    x = np.arange(T * n * d, dtype=float).reshape(T, n, d)
+    view = RunView(
+        name="odd",
+        label="odd",
+        t=np.linspace(0.0, 1.0, T),
+        x=x,
+        v=np.ones_like(x),
+        u=np.zeros_like(x),
+        u_terms={},
+        filtered=False,
+        lyapunov=None,
+        status="ok",
+        outcome="unknown",
+        message="",
+    )
+    p = Page(browser, write_replay(view, tmp_path / "odd.html"))
+    try:
+        assert p.console == [] and p.js("() => window.formsim.frames") == T
+        p.js("(i) => window.formsim.setFrame(i)", T - 1)
+        p.page.keyboard.press("ArrowRight")
+        for layer in p.js("() => Object.keys(window.formsim.layers)"):
+            p.js("(n) => window.formsim.setLayer(n, true)", layer)
+        p.js("() => { window.formsim.play(); window.formsim.pause(); }")
+        assert p.js("() => window.formsim.errors") == []
+    finally:
+        p.close()

@@ -137,8 +137,8 @@ def _header_metrics(m: dict) -> dict:
         elif v is None and k in m:
             out[k] = None
     cl = m.get("min_obstacle_clearance")
-    if cl:
-        known = [c for c in cl if c is not None]
+    if isinstance(cl, list) and cl:
+        known = [float(c) for c in cl if isinstance(c, int | float) and math.isfinite(c)]
         out["min_obstacle_clearance"] = min(known) if known else None
     return out
 
@@ -241,11 +241,24 @@ def view_of_folder(path: str | Path, label: str | None = None) -> RunView:
             f"{str(npz)!r} holds arrays of inconsistent shapes (t {t.shape}, x {x.shape}): "
             "not a formsim trajectory.npz",
         )
-    if t.size == 0 or not (np.isfinite(x).all() and np.isfinite(t).all()):
+    if t.size == 0 or not all(np.isfinite(a).all() for a in (t, x, v, u)):
         raise FormsimError("PATH", f"{str(npz)!r} holds no samples, or non-finite ones")
-    terms = {k[2:]: arrays[k] for k in arrays if k.startswith("u_") and k != "u_nominal"}
-    u_nom = arrays.get("u_nominal")
     notes = []
+    terms = {}
+    for k in arrays:
+        if k.startswith("u_") and k != "u_nominal":
+            a = np.asarray(arrays[k])
+            if a.shape == x.shape and a.dtype.kind == "f" and np.isfinite(a).all():
+                terms[k[2:]] = a
+            else:
+                notes.append(f"{k} (not finite, or not of the trajectory's shape)")
+    u_nom = arrays.get("u_nominal")
+    lyap = arrays.get("lyapunov")
+    if lyap is not None:
+        lyap = np.asarray(lyap, dtype=float) if np.shape(lyap) == t.shape else None
+        if lyap is None or not np.isfinite(lyap).all():
+            notes.append("V (not finite, or not one value per sample)")
+            lyap = None
     sc = None
     toml = folder / "scenario.toml"
     if toml.is_file():
@@ -266,8 +279,23 @@ def view_of_folder(path: str | Path, label: str | None = None) -> RunView:
         try:
             summary = json.loads(js.read_text(encoding="utf-8"))
         except (OSError, ValueError):
-            notes.append("summary.json could not be read: status and events unknown")
-    m = summary.get("metrics") or {}
+            summary = None
+        if not isinstance(summary, dict):
+            notes.append("summary.json (unreadable): status, events and metrics")
+            summary = {}
+    m = summary.get("metrics") if isinstance(summary.get("metrics"), dict) else {}
+    event = _event_of(summary.get("event"))
+    if summary.get("event") is not None and event is None:
+        notes.append("summary.json's event (malformed)")
+    trapped = []
+    pairs = m.get("trapped_intervals") or []
+    try:
+        trapped = [tuple(float(v) for v in pair) for pair in pairs]
+        if not all(len(p) == 2 and all(map(math.isfinite, p)) for p in trapped):
+            raise ValueError(pairs)
+    except (TypeError, ValueError):
+        notes.append("summary.json's trapped_intervals (malformed)")
+        trapped = []
     graph = None
     if sc is not None:
         graph = _graph_epochs_fixed(sc)
@@ -283,17 +311,31 @@ def view_of_folder(path: str | Path, label: str | None = None) -> RunView:
         u=u,
         u_terms=terms,
         filtered=u_nom is not None,
-        lyapunov=np.asarray(arrays["lyapunov"], dtype=float) if "lyapunov" in arrays else None,
-        status=summary.get("status", "unknown"),
-        outcome=summary.get("outcome", "unknown"),
-        message=summary.get("message", ""),
+        lyapunov=lyap,
+        status=str(summary.get("status", "unknown")),
+        outcome=str(summary.get("outcome", "unknown")),
+        message=str(summary.get("message", "")),
         scenario=sc,
-        event=summary.get("event"),
-        trapped=[tuple(p) for p in m.get("trapped_intervals") or ()],
+        event=event,
+        trapped=trapped,
         graph=graph,
         metrics=_header_metrics(m),
         notes=tuple(notes),
     )
+
+
+def _event_of(ev) -> dict | None:
+    """``summary.json``'s ``event`` as the page reads it, or None where it is malformed."""
+    if not isinstance(ev, dict):
+        return None
+    try:
+        t = float(ev["t"])
+        agents = [int(a) for a in ev.get("agents") or ()]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not (np.isfinite(t) and isinstance(ev.get("kind"), str)):
+        return None
+    return {"kind": ev["kind"], "t": t, "agents": agents, "obstacle": ev.get("obstacle")}
 
 
 def _proximity_epochs(sc, x0, csv: Path, notes: list) -> list:
@@ -306,13 +348,20 @@ def _proximity_epochs(sc, x0, csv: Path, notes: list) -> list:
     if not csv.is_file():
         notes.append("no graph.csv beside the trajectory: the proximity graph at the start only")
         return epochs
-    rows = csv.read_text(encoding="utf-8").splitlines()[1:]
+    rows = csv.read_text(encoding="utf-8", errors="replace").splitlines()[1:]
     current = None
+    n = a.shape[0]
     for row in rows:
-        t, change, i, j, _ = row.split(",")
-        if change not in ("on", "off"):
-            continue
-        i, j, t = int(i), int(j), float(t)
+        try:
+            t, change, i, j, _ = row.split(",")
+            if change not in ("on", "off"):
+                continue
+            i, j, t = int(i), int(j), float(t)
+            if not (0 <= i < n and 0 <= j < n and math.isfinite(t)):
+                raise ValueError(row)
+        except ValueError:
+            notes.append("graph.csv's link changes after a malformed row")
+            break
         if current is not None and t != current:
             epochs.append((current, np.argwhere(a)))
         a[i, j] = a[j, i] = change == "on"
@@ -394,7 +443,8 @@ def _graph(epochs: list, frames_t: np.ndarray) -> dict | None:
     note = None
     if total > GRAPH_MAX_EDGES:
         # keep the epochs in force at the frames (the page draws only those)
-        k = np.unique(np.searchsorted([t for t, _ in epochs], frames_t, side="right") - 1)
+        at = np.searchsorted([t for t, _ in epochs], frames_t, side="right") - 1
+        k = np.unique(np.maximum(at, 0))
         epochs = [epochs[i] for i in k]
         total = sum(len(e) for _, e in epochs)
         note = "graph epochs thinned to those in force at the frames"
