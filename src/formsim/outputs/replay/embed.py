@@ -52,15 +52,17 @@ __all__ = [
 #: The frames of a run take about this many bytes (before base64) when they can.
 FRAME_BYTES = 1_200_000
 #: ... and never more than this many, however many agents.
-MAX_FRAME_BYTES = 12_000_000
+MAX_FRAME_BYTES = 10_000_000
 #: Frames kept at least (within :data:`MAX_FRAME_BYTES`), so that a large run still plays.
 MIN_FRAMES = 400
 #: Up to this many agents each frame holds the input by term (hover shows it).
 TERMS_MAX_AGENTS = 100
 #: Up to this many agents the desired shape is drawn (fitted to the agents per frame).
 SHAPE_MAX_AGENTS = 200
-#: The graph layer holds at most this many directed edges over all its epochs.
-GRAPH_MAX_EDGES = 400_000
+#: The graph layer holds at most this many directed edges over all its epochs, and the
+#: formation layer at most this many pairs (so that a page of 100,000 agents stays near
+#: 17 MB: 13.3 MB of frames in base64 and two layers of 2.1 MB at most).
+GRAPH_MAX_EDGES = 200_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -524,6 +526,10 @@ def payload(view: RunView, share: int = 1) -> dict:
         events += [{"t": float(t0), "kind": "graph"} for t0, _ in view.graph[1:]]
     events.sort(key=lambda e: e["t"])
     sc = view.scenario
+    formation = None if sc is None else _formation(sc, view.x[idx])
+    notes = list(view.notes)
+    if sc is not None and formation is None:
+        notes.append(f"the formation's pairs (more than {GRAPH_MAX_EDGES:,})")
     data = {
         "name": view.name,
         "label": view.label,
@@ -548,10 +554,10 @@ def payload(view: RunView, share: int = 1) -> dict:
         "series": {k: None if a is None else _b64(a) for k, a in series.items()},
         "obstacles": [] if sc is None else _obstacles(sc, t),
         "graph": None if view.graph is None else _graph(view.graph, t),
-        "formation": None if sc is None else _formation(sc, view.x[idx]),
+        "formation": formation,
         "protocol": None if sc is None else sc.protocol.name,
         "description": "" if sc is None else sc.description.split(". ")[0],
         "collision_distance": 0.0 if sc is None else float(sc.collision_distance),
-        "notes": list(view.notes),
+        "notes": notes,
     }
     return data
