@@ -561,7 +561,8 @@
     }
 
     resize() {
-      for (const p of this.panels) {
+      // each panel and plot: its canvas's size in CSS pixels, its backing store in device ones
+      for (const p of [...this.panels, ...this.series]) {
         const rect = p.canvas.getBoundingClientRect();
         const dpr = window.devicePixelRatio || 1;
         p.w = Math.max(rect.width, 10);
@@ -569,15 +570,6 @@
         p.canvas.width = Math.round(p.w * dpr);
         p.canvas.height = Math.round(p.h * dpr);
         p.dpr = dpr;
-      }
-      for (const s of this.series) {
-        const rect = s.canvas.getBoundingClientRect();
-        const dpr = window.devicePixelRatio || 1;
-        s.w = Math.max(rect.width, 10);
-        s.h = Math.max(rect.height, 10);
-        s.canvas.width = Math.round(s.w * dpr);
-        s.canvas.height = Math.round(s.h * dpr);
-        s.dpr = dpr;
       }
       this.redraw();
     }
