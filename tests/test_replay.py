@@ -289,3 +289,9 @@ def test_a_trajectory_with_a_bad_term_keeps_the_rest(short, tmp_path):
     data = payload(view_of_folder(out))
     assert list(data["terms"]) == ["formation"] and data["series"]["lyapunov"] is None
     assert any("u_broken" in n for n in data["notes"]) and any("V" in n for n in data["notes"])
+
+
+def test_a_graph_too_large_to_embed_is_named_on_the_page(monkeypatch, tracking):
+    monkeypatch.setattr(P, "GRAPH_MAX_EDGES", 3)  # the ring has 4 edges
+    data = payload(view_of_result(tracking))
+    assert data["graph"]["edges"] == [] and "the graph's edges (more than 3)" in data["notes"]

@@ -449,9 +449,10 @@ def _graph(epochs: list, frames_t: np.ndarray) -> dict | None:
         k = np.unique(np.maximum(at, 0))
         epochs = [epochs[i] for i in k]
         total = sum(len(e) for _, e in epochs)
-        note = "graph epochs thinned to those in force at the frames"
+        note = "the graph's changes between frames"
         if total > GRAPH_MAX_EDGES:
-            return {"times": [], "edges": [], "offsets": [], "note": "graph too large to embed"}
+            note = f"the graph's edges (more than {GRAPH_MAX_EDGES:,})"
+            return {"times": [], "edges": [], "offsets": [], "note": note}
     offsets = np.cumsum([0] + [len(e) for _, e in epochs])
     flat = np.concatenate([np.asarray(e, dtype=np.int64).reshape(-1, 2) for _, e in epochs])
     return {
@@ -527,9 +528,12 @@ def payload(view: RunView, share: int = 1) -> dict:
     events.sort(key=lambda e: e["t"])
     sc = view.scenario
     formation = None if sc is None else _formation(sc, view.x[idx])
-    notes = list(view.notes)
+    graph = None if view.graph is None else _graph(view.graph, t)
+    notes = list(view.notes)  # each a thing the page does not show
     if sc is not None and formation is None:
         notes.append(f"the formation's pairs (more than {GRAPH_MAX_EDGES:,})")
+    if graph is not None and graph["note"]:
+        notes.append(graph["note"])
     data = {
         "name": view.name,
         "label": view.label,
@@ -553,7 +557,7 @@ def payload(view: RunView, share: int = 1) -> dict:
         "metrics": view.metrics,
         "series": {k: None if a is None else _b64(a) for k, a in series.items()},
         "obstacles": [] if sc is None else _obstacles(sc, t),
-        "graph": None if view.graph is None else _graph(view.graph, t),
+        "graph": graph,
         "formation": formation,
         "protocol": None if sc is None else sc.protocol.name,
         "description": "" if sc is None else sc.description.split(". ")[0],

@@ -64,7 +64,7 @@
     for (const name of Object.keys(r.series || {})) run.series[name] = f32(r.series[name]);
     run.obstacles = (r.obstacles || []).map((o) => Object.assign({}, o, { track: f32(o.track || null) }));
     if (r.graph && r.graph.edges && r.graph.edges.length) {
-      run.graph = { times: r.graph.times, offsets: r.graph.offsets, edges: i32(r.graph.edges), note: r.graph.note };
+      run.graph = { times: r.graph.times, offsets: r.graph.offsets, edges: i32(r.graph.edges) };
     } else run.graph = null;
     if (r.formation) {
       run.formation = { edges: i32(r.formation.edges), shape: null };
@@ -257,7 +257,6 @@
         const pre = this.compare ? r.label + ": " : "";
         notes.push(pre + thinningNote(r));
         for (const n of r.notes || []) notes.push(pre + n + " not shown");
-        if (r.graph && r.graph.note) notes.push(pre + r.graph.note);
         if (r.dim > 3) notes.push(pre + "the first three of " + r.dim + " coordinates are drawn");
         if (r.n > 100) notes.push(pre + "input by term not embedded above 100 agents: hover shows the applied input");
       }
