@@ -202,6 +202,15 @@ def test_play_pause_and_the_keyboard(tracking_page):
     assert p.js("() => window.formsim.playing()") is False
     p.page.keyboard.press("End")
     assert p.js("() => window.formsim.frame") == 4000
+    # after a click on the play button, space pauses (the button does not keep the focus)
+    p.page.get_by_title("play / pause (space)").click()
+    assert p.js("() => window.formsim.playing()") is True
+    p.page.keyboard.press(" ")
+    assert p.js("() => window.formsim.playing()") is False
+    p.page.locator("input[data-layer=trails]").click()  # a layer's checkbox, the same
+    p.page.keyboard.press("ArrowLeft")
+    assert p.js("() => window.formsim.layers.trails") is False
+    p.page.locator("input[data-layer=trails]").click()
     assert p.js("() => window.formsim.errors") == []
 
 

@@ -215,7 +215,7 @@
         let text = label;
         if (name === "velocity" && this.vref > 0) text += " (arrow: 1 m/s = " + fmt(this.arrowScale(this.vref), 3) + " m)";
         if (name === "input" && this.uref > 0) text += " (arrow: 1 m/s² = " + fmt(this.arrowScale(this.uref), 3) + " m)";
-        box.addEventListener("change", () => this.setLayer(name, box.checked));
+        box.addEventListener("change", () => { this.setLayer(name, box.checked); box.blur(); });
         this.layerBoxes[name] = box;
         side.append(el("label", { class: "layer" }, box, legendSwatch(name), el("span", { text })));
       }
@@ -270,7 +270,10 @@
       app.append(side);
 
       const tl = el("div", { id: "timeline" });
-      const btn = (label, title, fn) => el("button", { type: "button", title, text: label, onclick: fn });
+      // a button gives the focus back after a click, so that the keys (space above all)
+      // keep driving the replay rather than pressing the button again
+      const btn = (label, title, fn) =>
+        el("button", { type: "button", title, text: label, onclick: (e) => { fn(); e.currentTarget.blur(); } });
       this.playButton = btn("▶", "play / pause (space)", () => (this.playing ? this.pause() : this.play()));
       tl.append(btn("|◀◀", "first frame (Home)", () => { this.pause(); this.setFrame(0); }));
       tl.append(btn("◀", "step back (←)", () => this.step(-1)));
