@@ -207,9 +207,12 @@ def test_play_pause_and_the_keyboard(tracking_page):
     assert p.js("() => window.formsim.playing()") is True
     p.page.keyboard.press(" ")
     assert p.js("() => window.formsim.playing()") is False
+    was = p.js("() => window.formsim.layers.trails")
+    frame = p.js("() => window.formsim.setFrame(100)")
     p.page.locator("input[data-layer=trails]").click()  # a layer's checkbox, the same
     p.page.keyboard.press("ArrowLeft")
-    assert p.js("() => window.formsim.layers.trails") is False
+    assert p.js("() => window.formsim.layers.trails") is (not was)  # toggled once
+    assert p.js("() => window.formsim.frame") == frame - 1  # the key reached the page
     p.page.locator("input[data-layer=trails]").click()
     assert p.js("() => window.formsim.errors") == []
 
