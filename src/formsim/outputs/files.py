@@ -16,6 +16,7 @@ from .. import __version__
 from ..errors import FormsimError
 from ..results import Result
 from .atomic import FreshDir, atomic_write
+from .run_data import event_summary, filtered_input
 
 __all__ = [
     "summary_dict",
@@ -127,9 +128,7 @@ def summary_dict(result: Result) -> dict:
     ev = result.event
     final_x = ev.x if ev is not None else result.x[-1]
     final_v = ev.v if ev is not None else result.v[-1]
-    event = None
-    if ev is not None:
-        event = {"kind": ev.kind, "t": ev.t, "agents": list(ev.agents), "obstacle": ev.obstacle}
+    event = event_summary(ev)
     # Timings and whether this process compiled the kernels vary between reruns.
     solver = {k: v for k, v in result.stats.items() if k not in ("wall_time", "compiled")}
     sc = result.scenario
@@ -299,11 +298,7 @@ def write_run_into(
         ev = result.event
         arrays["x_final"] = ev.x if ev is not None else result.x[-1]
         arrays["v_final"] = ev.v if ev is not None else result.v[-1]
-    if (
-        result.u_nominal is not None
-        and result.u_nominal is not result.u
-        and not np.array_equal(result.u_nominal, result.u)
-    ):
+    if filtered_input(result):
         arrays["u_nominal"] = result.u_nominal
     atomic_write(npz, lambda f: np.savez_compressed(f, **arrays))
     written.append(npz)

@@ -164,23 +164,16 @@ def _graph_epochs_log(log) -> list:
 
 def view_of_result(result, label: str | None = None) -> RunView:
     """The :class:`RunView` of a :class:`~formsim.Result`."""
+    from ..run_data import event_summary, filtered_input
+
     sc = result.scenario
-    ev = result.event
-    event = None
-    if ev is not None:
-        event = {
-            "kind": ev.kind,
-            "t": float(ev.t),
-            "agents": [int(a) for a in ev.agents],
-            "obstacle": ev.obstacle,
-        }
+    event = event_summary(result.event)
     s = result.series
     log = getattr(result, "world_log", None)
     graph = _graph_epochs_log(log) if log is not None else _graph_epochs_fixed(sc)
     clear = None
     if s is not None and s.clearance.shape[1]:
         clear = s.clearance.min(axis=1)
-    u_nom = result.u_nominal if result.u_nominal is not None else result.u
     return RunView(
         name=sc.name,
         label=label or sc.name,
@@ -189,7 +182,7 @@ def view_of_result(result, label: str | None = None) -> RunView:
         v=result.v,
         u=result.u,
         u_terms=dict(result.u_terms),
-        filtered=u_nom is not result.u and not np.array_equal(u_nom, result.u),
+        filtered=filtered_input(result),
         lyapunov=result.lyapunov,
         status=result.status,
         outcome=result.outcome,
