@@ -623,7 +623,7 @@
         if (this.layers.obstacles) this.drawObstacles(g, panel, run, f, s);
         if (this.layers.graph && run.graph) this.drawGraph(g, panel, run, f);
         if (this.layers.formation && run.formation) this.drawFormation(g, panel, run, f);
-        if (this.layers.shape && run.formation && run.formation.shape) this.drawShape(g, panel, run, f, s);
+        if (this.layers.shape && run.formation && run.formation.shape) this.drawShape(g, panel, run, f);
         if (this.layers.trails) this.drawTrails(g, panel, run, f, tint);
         if (this.layers.velocity) this.drawVectors(g, panel, run, f, run.v, this.vref, false, tint);
         if (this.layers.input) this.drawVectors(g, panel, run, f, run.u, this.uref, true, tint);
@@ -835,7 +835,6 @@
       const left = 46, right = 6, top = 14, bottom = 14;
       s.left = left;
       s.width = s.w - left - right;
-      const T = this.master.t;
       s.t0 = Math.min(...this.runs.map((r) => r.t[0]));
       s.t1 = Math.max(...this.runs.map((r) => r.t_end));
       let lo = Infinity, hi = -Infinity;
@@ -904,7 +903,6 @@
       g.textAlign = "right";
       g.fillText(fmt(s.t1, 4) + " s", left + s.width, s.h - 2);
       g.textAlign = "left";
-      void T;
     }
 
     // ---- hover and pick
