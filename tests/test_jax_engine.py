@@ -111,3 +111,33 @@ def test_without_jax_the_error_names_the_extra(monkeypatch):
         match=r"^backend: 'jax' needs the optional extra: pip install 'formsim\[jax\]'$",
     ):
         J.require_jax()
+
+
+@pytest.mark.parametrize("name", ["paper-a", "paper-b", "octahedron-3d"])
+def test_simulate_with_the_jax_backend_gives_the_numba_result(name):
+    sc = rk4(name, 5.0)
+    a = fs.simulate(sc, backend="jax")
+    b = fs.simulate(sc, backend="numba")
+    assert a.stats["backend"] == "jax" and a.status == b.status == "ok"
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+    for key in ("formation_error", "velocity_disagreement", "control_effort", "lyapunov_final"):
+        assert a.metrics[key] == pytest.approx(b.metrics[key], rel=1e-9, abs=1e-12), key
+
+
+def test_samples_that_meet_an_obstacle_are_refused_not_carried_past_the_event():
+    """The guard of runs the engine cannot stop at their event (it does not locate
+    events yet): a trajectory through obstacle 0 of paper-b is refused."""
+    sc = rk4("paper-b", 1.0)
+    run = J.prepare(sc)
+    xs = np.repeat(sc.positions[None], run.t.size, axis=0)
+    J.check_no_collision(run, sc, xs)  # the start is clear
+    xs[-1, 2] = sc.obstacles[0].center
+    with pytest.raises(FormsimError, match="^scenario: the run meets an obstacle at t = 1 s"):
+        J.check_no_collision(run, sc, xs)
+
+
+def test_the_front_door_value_and_grad_is_the_engines():
+    sc = rk4("paper-b", 2.0)
+    assert fs.value_and_grad(sc, "control_effort", ["protocol.a"]) == J.value_and_grad(
+        sc, "control_effort", ["protocol.a"]
+    )

@@ -18,6 +18,16 @@ from .simulate import simulate, simulate_batch
 
 __version__ = "0.1.0"
 
+
+def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",)):
+    """The metric of the scenario's run and its derivative with respect to each key,
+    through the whole run (the JAX engine, the optional extra ``formsim[jax]``; see
+    :func:`formsim.backends.jax_engine.value_and_grad`)."""
+    from .backends.jax_engine import value_and_grad as _value_and_grad
+
+    return _value_and_grad(scenario, metric, wrt)
+
+
 _moved.install()
 
 __all__ = [
@@ -42,4 +52,5 @@ __all__ = [
     "build_protocol",
     "Result",
     "BatchResult",
+    "value_and_grad",
 ]

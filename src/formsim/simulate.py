@@ -14,7 +14,7 @@ from .checks import describe, integer, real_array
 from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
-from .integrate.driver import output_grid
+from .integrate.driver import Solution, output_grid
 from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
@@ -74,7 +74,7 @@ def simulate(
     ----------
     scenario
         From :func:`formsim.load_scenario` or built directly.
-    backend : {"auto", "numba", "numpy", "sparse"}
+    backend : {"auto", "numba", "numpy", "sparse", "jax"}
         ``"numba"``: the compiled right-hand side and integrator loop; ``"numpy"``: the
         readable reference; ``"auto"`` (default): numba where it applies (the paper
         protocol, with or without saturation, with a named kernel or a user kernel numba
@@ -83,7 +83,9 @@ def simulate(
         rounding (tested to 1e-10). A scenario stored sparsely (``scenario.sparse``: more
         than 1000 agents on a ``graph.knn`` graph, pairs ``"graph"``) runs on
         ``"sparse"`` (:mod:`formsim.backends.sparse_run`), the one engine that reads it;
-        ``result.stats["backend"]`` says which ran.
+        ``result.stats["backend"]`` says which ran. ``"jax"``: the differentiable engine
+        (:mod:`formsim.backends.jax_engine`, the optional extra ``formsim[jax]``; in
+        progress: the paper protocol with rk4 and still balls, runs that do not collide).
     progress
         Called with the simulated time after every accepted step (numpy backend); the
         compiled loop reports from its waiting thread, about 20 times a second after the
@@ -131,6 +133,8 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
         from .backends.sparse_run import simulate_sparse_scenario
 
         return simulate_sparse_scenario(scenario, progress)
+    if engine == "jax":
+        return _simulate_jax(scenario)
     check_work(scenario, engine)
     tc = scenario.time
     loop = ClosedLoop(scenario)
@@ -183,6 +187,41 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
     result.stats["compiled"] = compiled
     # Why "auto" ran the numpy reference (None when it ran compiled or numpy was asked for).
     result.stats["fallback"] = compiled_supported(scenario) if backend == "auto" else None
+    return result
+
+
+def _simulate_jax(scenario: Scenario) -> Result:
+    """The run on the JAX engine (:mod:`formsim.backends.jax_engine`, rk4 under
+    ``lax.scan``), packaged as every run is (series and metrics in numpy).
+
+    The engine does not stop at events yet: a run whose samples meet an obstacle or
+    each other is refused (use ``backend="numba"``), so that no Result carries a state
+    past a collision.
+    """
+    from .backends import jax_engine
+
+    run = jax_engine.prepare(scenario)
+    start = _time.perf_counter()
+    t, xs, vs, _ = run_out = jax_engine.run_rk4(run, checkpoint=False)
+    xs, vs = np.asarray(xs), np.asarray(vs)
+    wall = _time.perf_counter() - start
+    del run_out
+    jax_engine.check_no_collision(run, scenario, xs)
+    loop = ClosedLoop(scenario)
+    steps = int(np.asarray(t).size - 1)
+    sol = Solution(
+        t=np.asarray(t),
+        y=np.concatenate([xs.reshape(steps + 1, -1), vs.reshape(steps + 1, -1)], axis=1),
+        status="ok",
+        message="reached t_final",
+        event=None,
+        nfev=4 * steps,
+        nsteps=steps,
+        nrejected=0,
+    )
+    result = _package(scenario, loop, sol, wall, "jax")
+    result.stats["compiled"] = None
+    result.stats["fallback"] = None
     return result
 
 

@@ -26,7 +26,7 @@ __all__ = [
     "compile_count",
 ]
 
-BACKENDS = ("auto", "numba", "numpy", "sparse")
+BACKENDS = ("auto", "numba", "numpy", "sparse", "jax")
 #: The protocols the dense engine compiles (``dense.LAW_CODES``), each also with ``+cbf``.
 COMPILED_PROTOCOLS = ("paper", "linear-consensus", "olfati-saber")
 
@@ -115,6 +115,11 @@ def select_backend(scenario: Scenario, backend: str) -> str:
         )
     if backend == "numpy":
         return "numpy"
+    if backend == "jax":  # the differentiable engine; it refuses what it does not run
+        from .jax_engine import prepare
+
+        prepare(scenario)
+        return "jax"
     why = compiled_supported(scenario)
     if why is None:
         return "numba"

@@ -33,6 +33,7 @@ __all__ = [
     "METRICS",
     "KEYS",
     "value_and_grad",
+    "check_no_collision",
 ]
 
 #: The metrics :func:`value_and_grad` differentiates (their definitions as formsim's).
@@ -284,7 +285,7 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
 
     free = {base: jax.numpy.asarray(run.params[base]) for base, _ in keys}
     value, grads = jax.value_and_grad(loss)(free)
-    _check_no_collision(run, scenario)
+    check_no_collision(run, scenario)
     out = {}
     for (base, k), name in zip(keys, wrt, strict=True):
         g = np.asarray(grads[base])
@@ -292,10 +293,12 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     return float(value), out
 
 
-def _check_no_collision(run: JaxRun, scenario) -> None:
-    """Refuse a run whose samples meet an obstacle or each other: this engine does not
-    stop at events yet, and a gradient through a collision means nothing."""
-    _, xs, _, _ = run_rk4(run, checkpoint=False)
+def check_no_collision(run: JaxRun, scenario, xs=None) -> None:
+    """Refuse a run whose samples ``xs`` (default: run now) meet an obstacle or each
+    other: this engine does not stop at events yet, and a gradient through a collision
+    means nothing."""
+    if xs is None:
+        xs = run_rk4(run, checkpoint=False)[1]
     xs = np.asarray(xs)
     if run.m:
         rel = xs[:, :, None, :] - run.params["obstacles.centers"][None, None]
@@ -310,7 +313,7 @@ def _check_no_collision(run: JaxRun, scenario) -> None:
     cd = float(scenario.collision_distance)
     if cd > 0 and run.n > 1:
         diff = xs[:, :, None, :] - xs[:, None, :, :]
-        dist = np.sqrt((diff * diff).sum(-1)) + np.eye(run.n) * np.inf
+        dist = np.where(np.eye(run.n, dtype=bool), np.inf, np.sqrt((diff * diff).sum(-1)))
         if (dist <= cd).any():
             k = int(np.argwhere(dist <= cd)[0][0])
             raise FormsimError(
