@@ -141,3 +141,16 @@ def test_the_front_door_value_and_grad_is_the_engines():
     assert fs.value_and_grad(sc, "control_effort", ["protocol.a"]) == J.value_and_grad(
         sc, "control_effort", ["protocol.a"]
     )
+
+
+def test_a_vmapped_batch_equals_single_numba_runs():
+    sc = rk4("paper-b", 3.0)
+    rng = np.random.default_rng(np.random.SeedSequence(11))
+    x0 = sc.positions + rng.normal(scale=0.1, size=(3, *sc.positions.shape))
+    v0 = np.repeat(sc.velocities[None], 3, axis=0)
+    xs, vs, us = J.run_batch(J.prepare(sc), x0, v0)
+    assert xs.shape == (3, 301, 4, 2)
+    for b in range(3):
+        r = fs.simulate(sc.with_state(x0[b], v0[b]), backend="numba")
+        np.testing.assert_allclose(np.asarray(xs[b]), r.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(us[b]), r.u, rtol=0, atol=1e-9)

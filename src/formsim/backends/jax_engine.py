@@ -34,6 +34,7 @@ __all__ = [
     "KEYS",
     "value_and_grad",
     "check_no_collision",
+    "run_batch",
 ]
 
 #: The metrics :func:`value_and_grad` differentiates (their definitions as formsim's).
@@ -140,28 +141,40 @@ def prepare(scenario) -> JaxRun:
     return JaxRun(scenario)
 
 
-def _terms(run: JaxRun, p: dict, t, x, v):
+def _arrays(run: JaxRun) -> dict:
+    """The run's fixed arrays, passed to the jitted runner as inputs (not constants), so
+    that one compiled runner serves every scenario of the same shapes."""
+    a = {"weights": run.weights, "adjacency": run.adjacency, "off": run.off.astype(float)}
+    a["radius"], a["detection"], a["t"] = run.radius, run.detection, run.t
+    if run.ref is not None:
+        a["ref_times"], a["ref_vel"], a["ref_mask"] = run.ref
+    return a
+
+
+def _terms(s: dict, p: dict, t, x, v, kernel: str):
     """``(formation, velocity, obstacle, reference)`` inputs ``(n, d)``: the twins of
-    :class:`~formsim.protocols.paper.FormationTerm` etc."""
+    :class:`~formsim.protocols.paper.FormationTerm`, :class:`VelocityConsensusTerm`,
+    :class:`ObstacleAvoidanceTerm` and :class:`ReferenceVelocityTerm`; ``s`` holds
+    :func:`_arrays`."""
     import jax.numpy as jnp
 
-    off = run.off
+    off = s["off"] > 0
     diff = x[:, None, :] - x[None, :, :]
-    s = jnp.where(off, jnp.einsum("ijk,ijk->ij", diff, diff), 1.0)
+    ss = jnp.where(off, jnp.einsum("ijk,ijk->ij", diff, diff), 1.0)
     h = jnp.where(off, p["formation.distances"], 1.0)
-    if run.kernel == "log-inverse-square":
-        ds = (s - h * h) / (s * s)
+    if kernel == "log-inverse-square":
+        ds = (ss - h * h) / (ss * ss)
     else:  # log-inverse
-        ds = (1.0 - h / jnp.sqrt(s)) / (2.0 * s)
-    coef = 2.0 * p["protocol.a"] * run.weights * ds
+        ds = (1.0 - h / jnp.sqrt(ss)) / (2.0 * ss)
+    coef = 2.0 * p["protocol.a"] * s["weights"] * ds
     u_x = -jnp.einsum("ij,ijk->ik", coef, diff)
     e = v[:, None, :] - v[None, :, :]
     psi = p["protocol.beta"] * e / (1.0 + (e * e).sum(-1, keepdims=True))
-    u_v = -jnp.einsum("ij,ijk->ik", run.adjacency, psi)
-    if run.m:
+    u_v = -jnp.einsum("ij,ijk->ik", s["adjacency"], psi)
+    if s["radius"].shape[0]:
         rel = x[:, None, :] - p["obstacles.centers"][None]
         q = jnp.einsum("imk,imk->im", rel, rel)
-        r2, big2 = run.radius**2, run.detection**2
+        r2, big2 = s["radius"] ** 2, s["detection"] ** 2
         # the outer branch never sees the inner one's value: its gradient stays finite
         safe_q = jnp.where(q > big2, 0.5 * (r2 + big2), q)
         val = -2.0 * p["protocol.gamma"] * (big2 - r2) * (big2 - safe_q) / (safe_q - r2) ** 3
@@ -169,26 +182,22 @@ def _terms(run: JaxRun, p: dict, t, x, v):
         u_o = -jnp.einsum("im,imk->ik", coef_o, rel)
     else:
         u_o = jnp.zeros_like(x)
-    if run.ref is not None:
-        times, vel, mask = run.ref
-        vref = jnp.stack([jnp.interp(t, times, vel[:, k]) for k in range(vel.shape[1])])
-        u_r = -p["reference.gain"] * (v - vref[None, :]) * mask[:, None]
+    if "ref_times" in s:
+        vel = s["ref_vel"]
+        vref = jnp.stack([jnp.interp(t, s["ref_times"], vel[:, k]) for k in range(vel.shape[1])])
+        u_r = -p["reference.gain"] * (v - vref[None, :]) * s["ref_mask"][:, None]
     else:
         u_r = jnp.zeros_like(x)
     return u_x, u_v, u_o, u_r
 
 
-def run_rk4(run: JaxRun, params: dict | None = None, checkpoint: bool = True):
-    """``(t, x, v, u)`` at the output samples: RK4 with step ``time.dt`` (formsim's
-    ``rk4``), the input ``u`` at each sample. Each step is a ``jax.checkpoint`` so that
-    reverse-mode memory is the states, not every stage."""
-    jax = require_jax()
+def _scan(s: dict, p: dict, kernel: str, checkpoint: bool):
+    """``(x, v, u)`` at the samples ``s["t"]``: RK4, one step per output interval."""
+    import jax
     import jax.numpy as jnp
 
-    p = run.params if params is None else params
-
     def f(t, x, v):
-        return v, sum(_terms(run, p, t, x, v))
+        return v, sum(_terms(s, p, t, x, v, kernel))
 
     def step(carry, th):
         x, v = carry
@@ -202,13 +211,61 @@ def run_rk4(run: JaxRun, params: dict | None = None, checkpoint: bool = True):
         return (x1, v1), (x1, v1)
 
     body = jax.checkpoint(step) if checkpoint else step
-    t = jnp.asarray(run.t)
-    x0, v0 = jnp.asarray(p["agents.positions"]), jnp.asarray(p["agents.velocities"])
+    t = s["t"]
+    x0, v0 = p["agents.positions"], p["agents.velocities"]
     _, (xs, vs) = jax.lax.scan(body, (x0, v0), (t[:-1], jnp.diff(t)))
     xs = jnp.concatenate([x0[None], xs])
     vs = jnp.concatenate([v0[None], vs])
-    us = jax.vmap(lambda tt, x, v: sum(_terms(run, p, tt, x, v)))(t, xs, vs)
-    return t, xs, vs, us
+    us = jax.vmap(lambda tt, x, v: sum(_terms(s, p, tt, x, v, kernel)))(t, xs, vs)
+    return xs, vs, us
+
+
+_RUNNERS: dict = {}
+
+
+def _runner(kernel: str, checkpoint: bool, batched: bool = False):
+    """The jitted :func:`_scan` (vmapped over the starts when ``batched``), one per kind:
+    jax caches its compilations by the inputs' shapes."""
+    key = (kernel, checkpoint, batched)
+    if key not in _RUNNERS:
+        jax = require_jax()
+
+        def one(s, p):
+            return _scan(s, p, kernel, checkpoint)
+
+        if batched:
+
+            def many(s, p, x0, v0):
+                return jax.vmap(
+                    lambda a, b: one(s, {**p, "agents.positions": a, "agents.velocities": b})
+                )(x0, v0)
+
+            _RUNNERS[key] = jax.jit(many)
+        else:
+            _RUNNERS[key] = jax.jit(one)
+    return _RUNNERS[key]
+
+
+def run_rk4(run: JaxRun, params: dict | None = None, checkpoint: bool = True):
+    """``(t, x, v, u)`` at the output samples: RK4 with step ``time.dt`` (formsim's
+    ``rk4``), the input ``u`` at each sample. Each step is a ``jax.checkpoint`` so that
+    reverse-mode memory is the states, not every stage. Jitted once per kernel and
+    shapes (:func:`_runner`); under an outer transform (``grad``) it is traced inline."""
+    p = run.params if params is None else params
+    s = _arrays(run)
+    xs, vs, us = _runner(run.kernel, checkpoint)(s, p)
+    return s["t"], xs, vs, us
+
+
+def run_batch(run: JaxRun, x0, v0):
+    """``(x, v, u)`` of shape ``(B, T, n, d)``: the run from each start ``x0[b]``,
+    ``v0[b]`` (``(B, n, d)``), vectorised with ``vmap`` and jitted."""
+    import jax.numpy as jnp
+
+    s = _arrays(run)
+    return _runner(run.kernel, False, batched=True)(
+        s, run.params, jnp.asarray(x0, dtype=float), jnp.asarray(v0, dtype=float)
+    )
 
 
 def _metric(run: JaxRun, name: str, t, xs, vs, us, h):
