@@ -22,6 +22,7 @@ EVERY_COMMAND = {
     "list",
     "reproduce",
     "run",
+    "sensitivity",
     "show",
     "sweep",
     "tune",

@@ -154,3 +154,56 @@ def test_a_vmapped_batch_equals_single_numba_runs():
         r = fs.simulate(sc.with_state(x0[b], v0[b]), backend="numba")
         np.testing.assert_allclose(np.asarray(xs[b]), r.x, rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(us[b]), r.u, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("metric", ["time_weighted_error", "soft_min_clearance"])
+def test_the_surrogates_equal_their_numpy_twins_and_central_differences(metric):
+    """On paper-b-tracking (its agents enter the detection zones within 20 s)."""
+    sc = rk4("paper-b-tracking", 20.0)
+    value, g = J.value_and_grad(sc, metric, ("protocol.a", "protocol.gamma"))
+    r = fs.simulate(sc, backend="numba")
+    assert value == pytest.approx(J.surrogate_numpy(metric, sc, r.t, r.x), rel=1e-9)
+    for key, eps in (("protocol.a", 1e-4), ("protocol.gamma", 4e-5)):
+        base = getattr(sc.protocol, key.split(".")[1])
+        vals = []
+        for sgn in (1, -1):
+            s2 = sc.with_overrides({key: base + sgn * eps})
+            r2 = fs.simulate(s2, backend="numba")
+            vals.append(J.surrogate_numpy(metric, s2, r2.t, r2.x))
+        fd = (vals[0] - vals[1]) / (2 * eps)
+        assert g[key] == pytest.approx(fd, rel=1e-5), key
+
+
+def test_soft_min_clearance_needs_an_obstacle():
+    with pytest.raises(FormsimError, match="^metric: soft_min_clearance needs an obstacle"):
+        J.value_and_grad(rk4("paper-a", 1.0), "soft_min_clearance", "protocol.a")
+
+
+def test_the_sensitivity_command_prints_and_writes_elasticities(tmp_path, capsys):
+    from helpers import cli
+
+    out = tmp_path / "sens"
+    code, text, err = cli(
+        [
+            "sensitivity",
+            "paper-b",
+            "--set",
+            "time.method=rk4",
+            "--set",
+            "time.t_final=5",
+            "--metric",
+            "formation_error",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    assert "formation_error" in text and "protocol.gamma" in text
+    rows = (out / "sensitivity.csv").read_text("utf-8").splitlines()
+    assert len(rows) == 2 and rows[0].startswith("metric,value,d/d protocol.a")
+    sc = rk4("paper-b", 5.0)
+    value, g = J.value_and_grad(sc, "formation_error", "protocol.a")
+    elasticity = float(rows[1].split(",")[5])
+    assert elasticity == pytest.approx(g["protocol.a"] * sc.protocol.a / value, rel=1e-12)
+    assert (out / "sensitivity.png").stat().st_size > 0

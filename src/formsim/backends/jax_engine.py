@@ -37,8 +37,17 @@ __all__ = [
     "run_batch",
 ]
 
-#: The metrics :func:`value_and_grad` differentiates (their definitions as formsim's).
-METRICS = ("formation_error", "velocity_disagreement", "control_effort")
+#: The metrics :func:`value_and_grad` differentiates: three of formsim's (their
+#: definitions as :mod:`formsim.metrics`'s) and two smooth surrogates (docs/jax.md).
+METRICS = (
+    "formation_error",
+    "velocity_disagreement",
+    "control_effort",
+    "time_weighted_error",
+    "soft_min_clearance",
+)
+#: The temperature of ``soft_min_clearance``, m.
+SOFT_TAU = 0.05
 #: Scenario keys it differentiates with respect to (``obstacles[k].center`` too).
 KEYS = (
     "protocol.a",
@@ -268,10 +277,12 @@ def run_batch(run: JaxRun, x0, v0):
     )
 
 
-def _metric(run: JaxRun, name: str, t, xs, vs, us, h):
-    """formsim's metric ``name`` (:mod:`formsim.metrics`) of the sampled run."""
+def _metric(run: JaxRun, name: str, t, xs, vs, us, p: dict):
+    """The metric ``name`` of the sampled run with parameters ``p``: formsim's
+    (:mod:`formsim.metrics`) or a surrogate (docs/jax.md)."""
     import jax.numpy as jnp
 
+    h = p["formation.distances"]
     if name == "formation_error":  # max_{i,j} | ||x_i - x_j|| - h_ij | at t_final
         x = xs[-1]
         diff = x[:, None, :] - x[None, :, :]
@@ -284,7 +295,55 @@ def _metric(run: JaxRun, name: str, t, xs, vs, us, h):
     if name == "control_effort":  # ∫ Σ ||u_i||² dt, trapezoid on the output grid
         c = (us * us).sum(axis=(1, 2))
         return jnp.sum(0.5 * (c[1:] + c[:-1]) * jnp.diff(t))
+    if name == "time_weighted_error":
+        # (2 / T²) ∫ t e(t) dt, e the mean over pairs of (||x_i - x_j|| - h_ij)², m²:
+        # smooth where the group is formed too (an RMS would not be, at e = 0)
+        diff = xs[:, :, None, :] - xs[:, None, :, :]
+        dist = jnp.sqrt(jnp.where(run.off, (diff * diff).sum(-1), 1.0))
+        err = jnp.where(run.off, dist - h, 0.0)
+        e = (err * err).sum(axis=(1, 2)) / max(run.off.sum(), 1)
+        w = t * e
+        span = t[-1] - t[0]
+        return 2.0 / (span * span) * jnp.sum(0.5 * (w[1:] + w[:-1]) * jnp.diff(t))
+    if name == "soft_min_clearance":  # -τ log Σ exp(-c/τ) over samples, agents, obstacles
+        rel = xs[:, :, None, :] - p["obstacles.centers"][None, None]
+        c = jnp.sqrt((rel * rel).sum(-1)) - run.radius
+        return -SOFT_TAU * jax_logsumexp(-c.ravel() / SOFT_TAU)
     raise FormsimError("metric", f"unknown metric {name!r}; use one of {', '.join(METRICS)}")
+
+
+def jax_logsumexp(a):
+    from jax.scipy.special import logsumexp
+
+    return logsumexp(a)
+
+
+def run_centers(run: JaxRun):
+    """The obstacle centres in force in the traced computation (set by value_and_grad)."""
+    return (
+        run._centers
+        if getattr(run, "_centers", None) is not None
+        else run.params["obstacles.centers"]
+    )
+
+
+def surrogate_numpy(name: str, scenario, t, x) -> float:
+    """The numpy twin of the surrogate ``name`` on sampled positions ``x`` ``(T, n, d)``
+    (tests pin the JAX value to it on a numba run)."""
+    h = np.asarray(scenario.formation.distances, dtype=float)
+    n = x.shape[1]
+    off = ~np.eye(n, dtype=bool)
+    if name == "time_weighted_error":
+        dist = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1)
+        e = (np.where(off, dist - h, 0.0) ** 2).sum(axis=(1, 2)) / max(off.sum(), 1)
+        span = t[-1] - t[0]
+        return float(2.0 / span**2 * np.trapezoid(t * e, t))
+    if name == "soft_min_clearance":
+        from scipy.special import logsumexp
+
+        c = np.stack([o.clearance(x) for o in scenario.obstacles], axis=-1)
+        return float(-SOFT_TAU * logsumexp(-c.ravel() / SOFT_TAU))
+    raise FormsimError("metric", f"{name!r} is not a surrogate")
 
 
 def _key(key: str) -> tuple[str, int | None]:
@@ -335,10 +394,13 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     if metric not in METRICS:
         raise FormsimError("metric", f"unknown metric {metric!r}; use one of {', '.join(METRICS)}")
 
+    if metric == "soft_min_clearance" and run.m == 0:
+        raise FormsimError("metric", "soft_min_clearance needs an obstacle; the scenario has none")
+
     def loss(free):
         p = dict(run.params, **free)
         t, xs, vs, us = run_rk4(run, p)
-        return _metric(run, metric, t, xs, vs, us, p["formation.distances"])
+        return _metric(run, metric, t, xs, vs, us, p)
 
     free = {base: jax.numpy.asarray(run.params[base]) for base, _ in keys}
     value, grads = jax.value_and_grad(loss)(free)

@@ -34,6 +34,7 @@ COMMANDS = {
     "list": "list_cmd:list_",
     "reproduce": "reproduce:reproduce",
     "run": "run:run",
+    "sensitivity": "sensitivity:sensitivity",
     "show": "show:show",
     "sweep": "sweep:sweep",
     "tune": "tune:tune",
