@@ -95,3 +95,19 @@ def cli(argv, capsys) -> tuple[int, str, str]:
         main(list(map(str, argv)))
     out, err = capsys.readouterr()
     return exc.value.code, out, err
+
+
+def extra(module: str):
+    """``module`` of an optional extra (jax, optax): skipped with the extra's name when it
+    is not installed, unless ``FORMSIM_REQUIRE_JAX=1`` (CI, which installs the extra),
+    where its absence is a failure."""
+    import importlib
+    import os
+
+    import pytest
+
+    if os.environ.get("FORMSIM_REQUIRE_JAX") == "1":
+        return importlib.import_module(module)
+    return pytest.importorskip(
+        module, reason="needs the optional extra: pip install 'formsim[jax]'"
+    )

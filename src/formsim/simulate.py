@@ -14,7 +14,7 @@ from .checks import describe, integer, real_array
 from .dynamics import ClosedLoop
 from .errors import FormsimError, FormsimTypeError
 from .integrate import solve
-from .integrate.driver import Solution, output_grid
+from .integrate.driver import output_grid
 from .integrate.extrema import ExtremaTracker
 from .integrate.outcomes import Outcome
 from .metrics import Series, metrics_from_series, series_numpy
@@ -191,34 +191,17 @@ def _simulate(scenario: Scenario, backend: str, progress) -> Result:
 
 
 def _simulate_jax(scenario: Scenario) -> Result:
-    """The run on the JAX engine (:mod:`formsim.backends.jax_engine`, rk4 under
-    ``lax.scan``), packaged as every run is (series and metrics in numpy).
-
-    The engine does not stop at events yet: a run whose samples meet an obstacle or
-    each other is refused (use ``backend="numba"``), so that no Result carries a state
-    past a collision.
-    """
+    """The run on the JAX engine (:mod:`formsim.backends.jax_engine`: formsim's rk4 and
+    dopri5 with their events, under ``lax.while_loop``), packaged as every run is (the
+    series and metrics in numpy, the minima over continuous time from its steps)."""
     from .backends import jax_engine
 
     run = jax_engine.prepare(scenario)
     start = _time.perf_counter()
-    t, xs, vs, _ = run_out = jax_engine.run_rk4(run, checkpoint=False)
-    xs, vs = np.asarray(xs), np.asarray(vs)
-    wall = _time.perf_counter() - start
-    del run_out
-    jax_engine.check_no_collision(run, scenario, xs)
+    out = jax_engine.solve_run(run)
     loop = ClosedLoop(scenario)
-    steps = int(np.asarray(t).size - 1)
-    sol = Solution(
-        t=np.asarray(t),
-        y=np.concatenate([xs.reshape(steps + 1, -1), vs.reshape(steps + 1, -1)], axis=1),
-        status="ok",
-        message="reached t_final",
-        event=None,
-        nfev=4 * steps,
-        nsteps=steps,
-        nrejected=0,
-    )
+    sol = jax_engine.to_solution(run, scenario, out, loop)
+    wall = _time.perf_counter() - start
     result = _package(scenario, loop, sol, wall, "jax")
     result.stats["compiled"] = None
     result.stats["fallback"] = None
@@ -597,10 +580,12 @@ def simulate_batch(
         Keep only final states and metrics (default), or full results too.
     every : int
         With ``store="trajectory"``, keep every ``every``-th sample.
-    backend : {"auto", "numba", "numpy"}
-        As for :func:`simulate`; with numba the runs share the cores (threads over runs).
+    backend : {"auto", "numba", "numpy", "jax"}
+        As for :func:`simulate`; with numba the runs share the cores (threads over runs),
+        with jax each block of runs is one ``vmap`` of its solver.
     block : int
-        Runs integrated together before their metrics are computed (bounds memory).
+        Runs integrated together before their metrics are computed (bounds memory; with
+        jax, the device memory).
     network_seeds : array_like of int, shape (B,), optional
         Run ``b``'s ``[network] seed`` (docs/equations.md §11.3-11.4), so that each run
         draws its own losses and noise; default: the scenario's seed for every run (the
@@ -653,6 +638,8 @@ def simulate_batch(
         runs = _seeded(runs, network_seeds)
     if engine == "numpy":
         results = (simulate(sc, backend="numpy") for sc in runs)
+    elif engine == "jax":
+        results = _batch_jax(runs, block)
     elif scenario.protocol.base != "paper" or network_active(scenario) or world_active(scenario):
         # A rival's compiled constants depend on the run's initial state (Olfati-Saber's
         # γ-agent starts at the mean position, linear consensus aligns its offsets to it),
@@ -664,6 +651,26 @@ def simulate_batch(
         results = _batch_compiled(scenario, runs, x0, v0, block, store == "final")
     with compile_notice():  # one line if this first batch compiles the numba kernels
         return _collect(results, store, every)
+
+
+def _batch_jax(runs: list, block: int):
+    """The batch on the JAX engine: ``block`` runs at a time as one ``vmap`` of its
+    solver (:func:`formsim.backends.jax_engine.solve_batch`; on a GPU the chunk bounds
+    the device memory), each packaged as :func:`simulate` packages it."""
+    from .backends import jax_engine
+
+    for lo in range(0, len(runs), block):
+        part = runs[lo : lo + block]
+        start = _time.perf_counter()
+        jruns, outs = jax_engine.solve_batch(part, chunk=block)
+        wall = (_time.perf_counter() - start) / len(part)
+        for sc, run, out in zip(part, jruns, outs, strict=True):
+            loop = ClosedLoop(sc)
+            sol = jax_engine.to_solution(run, sc, out, loop)
+            result = _package(sc, loop, sol, wall, "jax")
+            result.stats["compiled"] = None
+            result.stats["fallback"] = None
+            yield result
 
 
 def _seeded(runs: list, seeds) -> list:

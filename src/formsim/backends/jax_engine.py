@@ -29,12 +29,13 @@ __all__ = [
     "check_supported",
     "JaxRun",
     "prepare",
-    "run_rk4",
     "METRICS",
     "KEYS",
     "value_and_grad",
-    "check_no_collision",
-    "run_batch",
+    "solve_run",
+    "solve_batch",
+    "to_solution",
+    "check_finished",
 ]
 
 #: The metrics :func:`value_and_grad` differentiates: three of formsim's (their
@@ -48,6 +49,8 @@ METRICS = (
 )
 #: The temperature of ``soft_min_clearance``, m.
 SOFT_TAU = 0.05
+#: The steppers it runs (formsim's, operation for operation: :mod:`.jax_solve`).
+METHODS = ("rk4", "dopri5")
 #: Scenario keys it differentiates with respect to (``obstacles[k].center`` too).
 KEYS = (
     "protocol.a",
@@ -74,7 +77,8 @@ def require_jax():
 
 
 def check_supported(scenario) -> None:
-    """Refuse, in one line naming the field, what this engine does not run yet."""
+    """Refuse, in one line naming the field, what this engine does not run."""
+    from ..model.network import network_active
     from ..model.world import world_active
     from ..protocols.user import is_user_name
 
@@ -82,24 +86,35 @@ def check_supported(scenario) -> None:
     why = None
     if getattr(scenario, "sparse", False):
         why = ("agents.count", "a scenario stored sparsely runs on the sparse engine only")
-    elif is_user_name(p.base) or p.base != "paper":
-        why = ("protocol.name", f"{p.name!r}: the jax engine runs the paper protocol only, yet")
+    elif is_user_name(p.base):
+        why = ("protocol.name", f"{p.name!r}: a user law is not in the jax engine; use numba")
     elif p.cbf:
-        why = ("protocol.name", "the CBF filter is not in the jax engine yet")
+        why = (
+            "protocol.name",
+            "the CBF filter (a QP at every evaluation) is not in the jax engine; use numba",
+        )
     elif scenario.actuator.u_max is not None:
-        why = ("actuator.u_max", "saturation is not in the jax engine yet")
+        why = ("actuator.u_max", "saturation is not in the jax engine; use numba")
     elif not isinstance(p.kernel, str):
         why = ("protocol.kernel", "a user kernel is not in the jax engine; use a named one")
-    elif scenario.time.method != "rk4":
-        why = ("time.method", f"{scenario.time.method!r}: the jax engine steps rk4 only, yet")
+    elif scenario.time.method not in METHODS:
+        why = (
+            "time.method",
+            f"{scenario.time.method!r}: the jax engine steps {' or '.join(METHODS)}",
+        )
     elif world_active(scenario):
-        why = ("world", "switching or proximity graphs, moving or shaped obstacles: not yet")
+        why = (
+            "world",
+            "switching or proximity graphs, moving or shaped obstacles are not in the jax "
+            "engine; use numba",
+        )
+    elif network_active(scenario):
+        why = (
+            "network",
+            "delays, sampled links, loss and noise are not in the jax engine; use numba",
+        )
     if why is not None:
         raise FormsimError(*why)
-    from ..model.network import network_active
-
-    if network_active(scenario):
-        raise FormsimError("network", "networks are not in the jax engine yet")
 
 
 class JaxRun:
@@ -132,15 +147,38 @@ class JaxRun:
         self.t_final = float(sc.time.t_final)
         self.ref = None
         if ref is not None:
-            from ..protocols.build import build_protocol
+            from ..protocols.build import build_paper_protocol
 
-            term = build_protocol(sc).reference
+            term = build_paper_protocol(sc).reference
             times = np.array([0.0]) if term.times is None else term.times
             vel = np.atleast_2d(term.velocity)
             self.ref = (times, vel, term.mask.astype(float))
         from ..integrate.driver import output_grid
 
         self.t = output_grid(self.t_final, self.dt)
+        tc = sc.time
+        self.method, self.rtol, self.atol = tc.method, float(tc.rtol), float(tc.atol)
+        self.max_steps = int(tc.max_steps)
+        self.law = sc.protocol.base
+        self.dmin = float(sc.collision_distance)
+        events = ["obstacle"] if self.m else []
+        if n > 1 and self.dmin > 0:
+            events.append("agents")
+        elif n > 1 and self.law != "paper":  # ClosedLoop.can_merge: bounded laws
+            events.append("coincide")
+        self.events = tuple(events)
+        self.rival = None
+        #: the keys value_and_grad takes (besides obstacles[k].center)
+        self.keys = KEYS
+        if self.law != "paper":
+            from .jax_rivals import rival_arrays, rival_params
+
+            self.rival = rival_arrays(sc)
+            gains = rival_params(sc)
+            self.params.update(gains)
+            # a rival's offsets and leader are fitted to the start (build.py): the start
+            # and the distances are constants of its law here, not parameters
+            self.keys = tuple(gains)
 
 
 def prepare(scenario) -> JaxRun:
@@ -157,7 +195,37 @@ def _arrays(run: JaxRun) -> dict:
     a["radius"], a["detection"], a["t"] = run.radius, run.detection, run.t
     if run.ref is not None:
         a["ref_times"], a["ref_vel"], a["ref_mask"] = run.ref
+    if run.rival is not None:
+        a["rival"] = run.rival
+    a["num"] = {
+        "rtol": run.rtol,
+        "atol": run.atol,
+        "dt": run.dt,
+        "max_steps": run.max_steps,
+        "dmin": run.dmin,
+    }
     return a
+
+
+def _input(s: dict, p: dict, t, x, v, kernel: str, law: str):
+    """The control input ``(n, d)`` of the law at ``(t, x, v)``."""
+    if law == "paper":
+        u_x, u_v, u_o, u_r = _terms(s, p, t, x, v, kernel)
+        return ((u_x + u_v) + u_o) + u_r
+    from .jax_rivals import rival_input
+
+    return rival_input(law, s["rival"], p, t, x, v)
+
+
+def _rhs(s: dict, p: dict, kernel: str, law: str, n: int, d: int):
+    """``f(t, y)`` on the flat state ``y = (x, v)``, as :class:`formsim.dynamics.ClosedLoop`."""
+    import jax.numpy as jnp
+
+    def f(t, y):
+        x, v = y[: n * d].reshape(n, d), y[n * d :].reshape(n, d)
+        return jnp.concatenate([v.ravel(), _input(s, p, t, x, v, kernel, law).ravel()])
+
+    return f
 
 
 def _terms(s: dict, p: dict, t, x, v, kernel: str):
@@ -200,81 +268,227 @@ def _terms(s: dict, p: dict, t, x, v, kernel: str):
     return u_x, u_v, u_o, u_r
 
 
-def _scan(s: dict, p: dict, kernel: str, checkpoint: bool):
-    """``(x, v, u)`` at the samples ``s["t"]``: RK4, one step per output interval."""
-    import jax
-    import jax.numpy as jnp
-
-    def f(t, x, v):
-        return v, sum(_terms(s, p, t, x, v, kernel))
-
-    def step(carry, th):
-        x, v = carry
-        t, h = th  # each output interval is one step (the last may be shorter)
-        k1x, k1v = f(t, x, v)
-        k2x, k2v = f(t + h / 2, x + h / 2 * k1x, v + h / 2 * k1v)
-        k3x, k3v = f(t + h / 2, x + h / 2 * k2x, v + h / 2 * k2v)
-        k4x, k4v = f(t + h, x + h * k3x, v + h * k3v)
-        x1 = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        v1 = v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        return (x1, v1), (x1, v1)
-
-    body = jax.checkpoint(step) if checkpoint else step
-    t = s["t"]
-    x0, v0 = p["agents.positions"], p["agents.velocities"]
-    _, (xs, vs) = jax.lax.scan(body, (x0, v0), (t[:-1], jnp.diff(t)))
-    xs = jnp.concatenate([x0[None], xs])
-    vs = jnp.concatenate([v0[None], vs])
-    us = jax.vmap(lambda tt, x, v: sum(_terms(s, p, tt, x, v, kernel)))(t, xs, vs)
-    return xs, vs, us
-
-
 _RUNNERS: dict = {}
 
 
-def _runner(kernel: str, checkpoint: bool, batched: bool = False):
-    """The jitted :func:`_scan` (vmapped over the starts when ``batched``), one per kind:
-    jax caches its compilations by the inputs' shapes."""
-    key = (kernel, checkpoint, batched)
+#: Accepted steps per output interval whose ends a run keeps (for the replay of
+#: :func:`extrema_of` and :func:`value_and_grad`); a run with more in some interval is
+#: solved once more with four times the room.
+STEP_ROOM = 4
+
+
+def _solver(run: JaxRun, room: int, batched: bool = False):
+    """The jitted :func:`formsim.backends.jax_solve.solve` of the run's kind: one per
+    method, events, kernel, law and room (jax caches by the inputs' shapes)."""
+    key = ("solve", run.method, run.events, run.kernel, run.law, run.n, run.d, room, batched)
     if key not in _RUNNERS:
         jax = require_jax()
+        import jax.numpy as jnp
+
+        from .jax_solve import Config, solve
+
+        cfg = Config(run.method, run.events)
+        n, d = run.n, run.d
 
         def one(s, p):
-            return _scan(s, p, kernel, checkpoint)
+            fun = _rhs(s, p, run.kernel, run.law, n, d)
+            y0 = jnp.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
+            return solve(
+                fun, s["t"], y0, cfg, s["num"], n, d, p["obstacles.centers"], s["radius"], room
+            )
 
-        if batched:
-
-            def many(s, p, x0, v0):
-                return jax.vmap(
-                    lambda a, b: one(s, {**p, "agents.positions": a, "agents.velocities": b})
-                )(x0, v0)
-
-            _RUNNERS[key] = jax.jit(many)
-        else:
-            _RUNNERS[key] = jax.jit(one)
+        _RUNNERS[key] = jax.jit(jax.vmap(one) if batched else one)
     return _RUNNERS[key]
 
 
-def run_rk4(run: JaxRun, params: dict | None = None, checkpoint: bool = True):
-    """``(t, x, v, u)`` at the output samples: RK4 with step ``time.dt`` (formsim's
-    ``rk4``), the input ``u`` at each sample. Each step is a ``jax.checkpoint`` so that
-    reverse-mode memory is the states, not every stage. Jitted once per kernel and
-    shapes (:func:`_runner`); under an outer transform (``grad``) it is traced inline."""
+def solve_run(run: JaxRun, params: dict | None = None) -> dict:
+    """The run by :func:`formsim.backends.jax_solve.solve`, as numpy arrays, with
+    ``steps``: the end of every accepted step (solved again with more room per output
+    interval where they did not fit)."""
     p = run.params if params is None else params
-    s = _arrays(run)
-    xs, vs, us = _runner(run.kernel, checkpoint)(s, p)
-    return s["t"], xs, vs, us
+    room = STEP_ROOM
+    while True:
+        out = _numpy(_solver(run, room)(_arrays(run), p))
+        if not out["crowded"]:
+            return out
+        room *= 4
 
 
-def run_batch(run: JaxRun, x0, v0):
-    """``(x, v, u)`` of shape ``(B, T, n, d)``: the run from each start ``x0[b]``,
-    ``v0[b]`` (``(B, n, d)``), vectorised with ``vmap`` and jitted."""
-    import jax.numpy as jnp
+def _numpy(raw: dict) -> dict:
+    """A raw run as numpy arrays, its step ends gathered into ``steps``."""
+    out = {k: np.asarray(v) for k, v in raw.items()}
+    ends = out.pop("ends")
+    out["steps"] = ends[np.isfinite(ends)]
+    return out
 
-    s = _arrays(run)
-    return _runner(run.kernel, False, batched=True)(
-        s, run.params, jnp.asarray(x0, dtype=float), jnp.asarray(v0, dtype=float)
+
+def lockstep(run: JaxRun) -> bool:
+    """Whether a batch of such runs goes as one ``vmap`` (True) or run by run.
+
+    A vmapped loop runs in lockstep: each output interval costs every run as many trial
+    steps as the run that needs the most. Fixed steps (rk4) are in lockstep anyway; on
+    a GPU the lanes are there to be used; but adaptive runs on the CPU cores go faster
+    one after the other, each run its own jitted loop (docs/jax.md has the figures).
+    """
+    jax = require_jax()
+    return run.method == "rk4" or jax.default_backend() != "cpu"
+
+
+def solve_batch(scenarios, chunk: int = 256, vmap: bool | None = None):
+    """The raw runs (as :func:`solve_run`'s) of scenarios that differ only in their
+    values (starts, gains, distances, obstacle centres): ``chunk`` of them at a time as
+    one ``vmap`` of the solver, so that memory stays bounded by the chunk (on a GPU, the
+    device memory). Returns ``(runs, outs)``, the :class:`JaxRun` of each and its raw run.
+    ``vmap``: force one way or the other (default: :func:`lockstep`).
+    """
+    jax = require_jax()
+    runs = [prepare(sc) for sc in scenarios]
+    outs: list = []
+    if not (lockstep(runs[0]) if vmap is None else vmap):
+        return runs, [solve_run(r) for r in runs]
+    for lo in range(0, len(runs), chunk):
+        part = runs[lo : lo + chunk]
+        S = jax.tree.map(lambda *a: np.stack(a), *[_arrays(r) for r in part])
+        P = jax.tree.map(lambda *a: np.stack(a), *[r.params for r in part])
+        raw = {k: np.asarray(v) for k, v in _solver(part[0], STEP_ROOM, True)(S, P).items()}
+        for b, r in enumerate(part):
+            out = _numpy({k: v[b] for k, v in raw.items()})
+            outs.append(solve_run(r) if out["crowded"] else out)  # alone, with more room
+    return runs, outs
+
+
+def to_solution(run: JaxRun, scenario, out: dict, loop, extrema: bool = True):
+    """A :class:`formsim.integrate.Solution` of the raw run ``out``, worded by the
+    driver's :class:`~formsim.integrate.outcomes.Outcome` (the event sentence by the
+    run's :class:`~formsim.dynamics.ClosedLoop`), with the continuous-time minima of the
+    replayed steps (:func:`extrema_of`) unless ``extrema`` is False."""
+    from ..integrate.driver import Solution
+    from ..integrate.events import EventRecord
+    from ..integrate.outcomes import Outcome
+    from .jax_solve import STATUS
+
+    n_out = int(out["n_out"])
+    status = STATUS[int(out["status"])]
+    t_stop, y_stop = float(out["t"]), out["y_last"]
+    record = failure = None
+    word, message = "ok", Outcome.OK.message()
+    if status == "event":
+        name = run.events[int(out["event"])]
+        name = "agents" if name == "coincide" else name
+        ev = next(e for e in loop.events() if e.name == name)
+        te, ye = float(out["t_event"]), out["y_event"]
+        record = EventRecord(name, te, ye.copy(), ev.describe(te, ye))
+        word, message = "event", record.message
+    elif status == "underflow":
+        word = "failed"
+        message = Outcome.STEP_UNDERFLOW.message(min_step=float(out["floor"]), t=t_stop)
+        failure = (t_stop, y_stop.copy())
+    elif status == "max_steps":
+        word = "failed"
+        message = Outcome.MAX_STEPS.message(max_steps=run.max_steps, t=t_stop)
+        failure = (t_stop, y_stop.copy())
+    elif status == "stalled":
+        word = "failed"
+        message = Outcome.STEP_STALLED.message(
+            t0=float(out["t_window"]),
+            t1=t_stop,
+            min_step=float(out["pace"]),
+            max_steps=run.max_steps,
+        )
+        failure = (t_stop, y_stop.copy())
+    elif status == "nonfinite":
+        word = "failed"
+        if run.method == "rk4":
+            t1 = float(run.t[min(n_out, run.t.size - 1)])
+            message = Outcome.FIXED_STEP_NONFINITE.message(t0=t_stop, t1=t1)
+        else:
+            message = Outcome.STEP_NONFINITE.message(t=t_stop)
+    elif status == "initial_nonfinite":
+        word = "failed"
+        message = Outcome.INITIAL_NONFINITE.message(t=float(run.t[0]))
+    ex = None
+    if extrema and word != "failed" and status != "initial_nonfinite":
+        ex = extrema_of(run, scenario, out, record)
+    return Solution(
+        t=run.t[:n_out].copy(),
+        y=out["y"][:n_out].copy(),
+        status=word,
+        message=message,
+        event=record,
+        nfev=int(out["nfev"]),
+        nsteps=int(out["nsteps"]),
+        nrejected=int(out["nrejected"]),
+        failure=failure,
+        extrema=ex,
     )
+
+
+def _replayer(run: JaxRun, checkpoint: bool):
+    """The jitted :func:`formsim.backends.jax_solve.replay` of the run's kind."""
+    key = ("replay", run.method, run.kernel, run.law, run.n, run.d, checkpoint)
+    if key not in _RUNNERS:
+        jax = require_jax()
+        import jax.numpy as jnp
+
+        from .jax_solve import replay
+
+        n, d = run.n, run.d
+
+        def go(s, p, steps, idx):
+            fun = _rhs(s, p, run.kernel, run.law, n, d)
+            y0 = jnp.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
+            return replay(fun, s["t"][0], y0, steps, run.method, idx, s["t"], checkpoint)
+
+        _RUNNERS[key] = go if checkpoint else jax.jit(go)
+    return _RUNNERS[key]
+
+
+def _padded(steps: np.ndarray, t: np.ndarray):
+    """The step ends padded with empty steps to a multiple of 512 (fewer compilations),
+    and each sample's step: the first whose end is at or after it."""
+    size = max(512, -(-steps.size // 512) * 512)
+    pad = np.full(size, steps[-1] if steps.size else t[0])
+    pad[: steps.size] = steps
+    idx = np.minimum(np.searchsorted(steps, t, side="left"), max(steps.size - 1, 0))
+    return pad, idx
+
+
+def extrema_of(run: JaxRun, scenario, out: dict, record):
+    """The continuous-time minima (:class:`formsim.integrate.extrema.ExtremaTracker`) over
+    the run's accepted steps, replayed (:func:`formsim.backends.jax_solve.replay`) and
+    handed to the numpy tracker step by step, up to the event in the step with one."""
+    from ..integrate.extrema import ExtremaTracker, position_coeffs
+    from ..integrate.rk import HermiteDense, PolyDense
+    from .jax_solve import _P
+
+    steps = out["steps"]
+    obs = scenario.obstacles
+    centers = np.array([o.center for o in obs], dtype=float).reshape(len(obs), run.d)
+    tracker = ExtremaTracker(run.n, run.d, centers, [o.radius for o in obs])
+    y0 = np.concatenate(
+        [run.params["agents.positions"].ravel(), run.params["agents.velocities"].ravel()]
+    )
+    tracker.start(float(run.t[0]), y0)
+    if steps.size:
+        pad, idx = _padded(steps, run.t)
+        _, _, (starts, ends, ya, yb, fa, fb, K) = _replayer(run, False)(
+            _arrays(run), run.params, pad, idx
+        )
+        starts, ends, ya, yb = map(np.asarray, (starts, ends, ya, yb))
+        fa, fb, K = map(np.asarray, (fa, fb, K))
+        npos = run.n * run.d
+        for k in range(steps.size):
+            t0, t1 = float(starts[k]), float(ends[k])
+            h = t1 - t0
+            if run.method == "dopri5":
+                dense = PolyDense(t0, h, ya[k], K[k].T @ _P)
+            else:
+                dense = HermiteDense(t0, h, ya[k], yb[k], fa[k], fb[k])
+            t_stop, y_stop = t1, yb[k]
+            if record is not None and k == steps.size - 1:
+                t_stop, y_stop = record.t, record.y
+            tracker.step(t0, t_stop, ya[k], y_stop, position_coeffs(dense, t0, t_stop, npos))
+    return tracker.result()
 
 
 def _metric(run: JaxRun, name: str, t, xs, vs, us, p: dict):
@@ -318,15 +532,6 @@ def jax_logsumexp(a):
     return logsumexp(a)
 
 
-def run_centers(run: JaxRun):
-    """The obstacle centres in force in the traced computation (set by value_and_grad)."""
-    return (
-        run._centers
-        if getattr(run, "_centers", None) is not None
-        else run.params["obstacles.centers"]
-    )
-
-
 def surrogate_numpy(name: str, scenario, t, x) -> float:
     """The numpy twin of the surrogate ``name`` on sampled positions ``x`` ``(T, n, d)``
     (tests pin the JAX value to it on a numba run)."""
@@ -346,15 +551,16 @@ def surrogate_numpy(name: str, scenario, t, x) -> float:
     raise FormsimError("metric", f"{name!r} is not a surrogate")
 
 
-def _key(key: str) -> tuple[str, int | None]:
+def _key(key: str, run: JaxRun) -> tuple[str, int | None]:
+    """``(parameter, obstacle index or None)`` of a ``wrt`` key of the run's law."""
     import re
 
     m = re.fullmatch(r"obstacles\[(\d+)\]\.center", key)
     if m:
         return "obstacles.centers", int(m.group(1))
-    if key not in KEYS:
+    if key not in run.keys:
         raise FormsimError(
-            "wrt", f"unknown key {key!r}; use {', '.join(KEYS)} or obstacles[k].center"
+            "wrt", f"unknown key {key!r}; use {', '.join(run.keys)} or obstacles[k].center"
         )
     return key, None
 
@@ -387,56 +593,73 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     run = prepare(scenario)
     if isinstance(wrt, str):
         wrt = (wrt,)
-    keys = [_key(k) for k in wrt]
+    keys = [_key(k, run) for k in wrt]
     for (_, k), name in zip(keys, wrt, strict=True):
         if k is not None and not 0 <= k < run.m:
             raise FormsimError("wrt", f"{name}: the scenario has {run.m} obstacles")
     if metric not in METRICS:
         raise FormsimError("metric", f"unknown metric {metric!r}; use one of {', '.join(METRICS)}")
-
     if metric == "soft_min_clearance" and run.m == 0:
         raise FormsimError("metric", "soft_min_clearance needs an obstacle; the scenario has none")
-
-    def loss(free):
-        p = dict(run.params, **free)
-        t, xs, vs, us = run_rk4(run, p)
-        return _metric(run, metric, t, xs, vs, us, p)
-
+    out = solve_run(run)
+    check_finished(run, scenario, out)
+    pad, idx = _padded(out["steps"], run.t)
     free = {base: jax.numpy.asarray(run.params[base]) for base, _ in keys}
-    value, grads = jax.value_and_grad(loss)(free)
-    check_no_collision(run, scenario)
-    out = {}
+    value, grads = _gradient(run, metric, tuple(sorted(free)))(
+        _arrays(run), run.params, free, pad, idx
+    )
+    result = {}
     for (base, k), name in zip(keys, wrt, strict=True):
         g = np.asarray(grads[base])
-        out[name] = float(g) if g.ndim == 0 else (g[k].copy() if k is not None else g)
-    return float(value), out
+        result[name] = float(g) if g.ndim == 0 else (g[k].copy() if k is not None else g)
+    return float(value), result
 
 
-def check_no_collision(run: JaxRun, scenario, xs=None) -> None:
-    """Refuse a run whose samples ``xs`` (default: run now) meet an obstacle or each
-    other: this engine does not stop at events yet, and a gradient through a collision
-    means nothing."""
-    if xs is None:
-        xs = run_rk4(run, checkpoint=False)[1]
-    xs = np.asarray(xs)
-    if run.m:
-        rel = xs[:, :, None, :] - run.params["obstacles.centers"][None, None]
-        clear = np.sqrt((rel * rel).sum(-1)) - run.radius
-        if (clear <= 0).any():
-            k = int(np.argwhere(clear <= 0)[0][0])
-            raise FormsimError(
-                "scenario",
-                f"the run meets an obstacle at t = {run.t[k]:g} s; the jax engine does not "
-                "stop at events yet, so it gives no gradient through one",
+def _gradient(run: JaxRun, metric: str, names: tuple):
+    """The jitted value and gradient of ``metric`` in the parameters ``names``, on the
+    run's accepted steps (:func:`formsim.backends.jax_solve.replay`, each step a
+    ``jax.checkpoint``)."""
+    key = ("grad", run.method, run.kernel, run.law, run.n, run.d, run.m, metric, names)
+    if key not in _RUNNERS:
+        jax = require_jax()
+
+        go = _replayer(run, True)
+        n, d = run.n, run.d
+
+        def loss(free, s, p, pad, idx):
+            q = dict(p, **free)
+            ys = go(s, q, pad, idx)[0]
+            xs = ys[:, : n * d].reshape(-1, n, d)
+            vs = ys[:, n * d :].reshape(-1, n, d)
+            us = jax.vmap(lambda tt, x, v: _input(s, q, tt, x, v, run.kernel, run.law))(
+                s["t"], xs, vs
             )
-    cd = float(scenario.collision_distance)
-    if cd > 0 and run.n > 1:
-        diff = xs[:, :, None, :] - xs[:, None, :, :]
-        dist = np.where(np.eye(run.n, dtype=bool), np.inf, np.sqrt((diff * diff).sum(-1)))
-        if (dist <= cd).any():
-            k = int(np.argwhere(dist <= cd)[0][0])
-            raise FormsimError(
-                "scenario",
-                f"two agents meet at t = {run.t[k]:g} s; the jax engine does not stop at "
-                "events yet, so it gives no gradient through one",
-            )
+            return _metric(run, metric, s["t"], xs, vs, us, q)
+
+        def vg(s, p, free, pad, idx):
+            return jax.value_and_grad(loss)(free, s, p, pad, idx)
+
+        _RUNNERS[key] = jax.jit(vg)
+    return _RUNNERS[key]
+
+
+def check_finished(run: JaxRun, scenario, out: dict) -> None:
+    """Refuse a run that did not reach ``t_final``: a gradient through a collision or a
+    failed step means nothing (the metric jumps there)."""
+    from .jax_solve import STATUS
+
+    status = STATUS[int(out["status"])]
+    if status == "ok":
+        return
+    if status == "event":
+        name = run.events[int(out["event"])]
+        what = "meets an obstacle" if name == "obstacle" else "ends in a collision of two agents"
+        raise FormsimError(
+            "scenario",
+            f"the run {what} at t = {float(out['t_event']):.6g} s; a metric's gradient "
+            "through an event means nothing (change the start or the gains)",
+        )
+    raise FormsimError(
+        "scenario",
+        f"the run failed at t = {float(out['t']):.6g} s ({status}); no gradient of a failed run",
+    )

@@ -1,5 +1,5 @@
 """``formsim sensitivity``: each metric's elasticity with respect to each gain, by
-gradients through the whole run (the JAX engine; issue 18, in progress)."""
+gradients through the whole run (the JAX engine, docs/jax.md)."""
 
 from __future__ import annotations
 
@@ -14,22 +14,19 @@ from .options import EXIT_OK, echo, load_with_sets, out_option, set_option
 
 def elasticities(sc, metrics=None):
     """``[(metric, value, {gain: (derivative, elasticity)})]``: ``∂m/∂p`` and
-    ``∂ log m / ∂ log p = (p / m) ∂m/∂p`` (None where ``m`` is 0) for each gain of the
-    scenario (``protocol.a``, ``beta``, ``gamma`` with obstacles, ``reference.gain`` with a
-    reference)."""
-    from ..backends.jax_engine import value_and_grad
+    ``∂ log m / ∂ log p = (p / m) ∂m/∂p`` (None where ``m`` or ``p`` is 0) for each gain
+    of the scenario's law: for the paper's, ``protocol.a``, ``beta``, ``gamma`` (with
+    obstacles) and ``reference.gain`` (with a reference); for a rival, its own gains."""
+    import numpy as np
 
-    gains = ["protocol.a", "protocol.beta"]
-    if sc.obstacles:
-        gains.append("protocol.gamma")
-    if sc.reference is not None:
-        gains.append("reference.gain")
-    values = {
-        "protocol.a": sc.protocol.a,
-        "protocol.beta": sc.protocol.beta,
-        "protocol.gamma": sc.protocol.gamma,
-        "reference.gain": None if sc.reference is None else sc.reference.gain,
-    }
+    from ..backends.jax_engine import prepare, value_and_grad
+
+    run = prepare(sc)
+    gains = [k for k in run.keys if np.ndim(run.params[k]) == 0]
+    if not sc.obstacles:
+        gains = [g for g in gains if g != "protocol.gamma"]
+    if sc.reference is None:
+        gains = [g for g in gains if g != "reference.gain"]
     if metrics is None:
         metrics = ["formation_error", "velocity_disagreement", "control_effort"]
         metrics.append("time_weighted_error")
@@ -40,8 +37,8 @@ def elasticities(sc, metrics=None):
         value, grads = value_and_grad(sc, m, gains)
         per = {}
         for g in gains:
-            d = grads[g]
-            per[g] = (d, None if value == 0 else float(d * values[g] / value))
+            d, p = grads[g], float(run.params[g])
+            per[g] = (d, None if value == 0 or p == 0 else float(d * p / value))
         rows.append((m, value, per))
     return rows
 
@@ -58,7 +55,8 @@ def elasticities(sc, metrics=None):
 )
 def sensitivity(scenario, sets, out, metrics):
     """Print each metric's elasticity d log m / d log p with respect to each gain of
-    SCENARIO (needs the optional extra formsim[jax]; rk4 and the paper protocol)."""
+    SCENARIO, from gradients through the whole run (needs the optional extra
+    formsim[jax]; the paper protocol or a rival, rk4 or dopri5)."""
     sc = load_with_sets(scenario, sets)
     rows = elasticities(sc, list(metrics) or None)
     gains = list(rows[0][2])
@@ -79,7 +77,7 @@ def sensitivity(scenario, sets, out, metrics):
                 ]
             )
     _figure(rows, gains, out / "sensitivity.png", sc.name)
-    echo(f"{sc.name}: elasticities d log m / d log p (the jax engine, rk4)")
+    echo(f"{sc.name}: elasticities d log m / d log p (the jax engine, {sc.time.method})")
     echo(f"  {'metric':<22} {'value':>12} " + " ".join(f"{g:>16}" for g in gains))
     for m, v, per in rows:
         cells = " ".join(

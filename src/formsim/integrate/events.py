@@ -74,9 +74,9 @@ def motion_bound(dense, t0: float, t1: float, n: int, d: int):
     interpolant other than formsim's own (a scipy solver's is fitted, not exact).
     """
     from .extrema import position_coeffs
-    from .rk import _HermiteDense, _PolyDense
+    from .rk import HermiteDense, PolyDense
 
-    if not isinstance(dense, _PolyDense | _HermiteDense):
+    if not isinstance(dense, PolyDense | HermiteDense):
         return None
     A = position_coeffs(dense, t0, t1, n * d).reshape(-1, n, d)
     tau = np.zeros(n)

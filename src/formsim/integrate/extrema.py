@@ -246,12 +246,12 @@ def position_coeffs(dense, t0: float, t1: float, npos: int) -> np.ndarray:
     rounding for RK23, RK45, DOP853, Radau, BDF and LSODA). ``t1`` may end before the step
     (an event): the span ``[t0, t1]`` is rescaled to ``u in [0, 1]``.
     """
-    from .rk import _HermiteDense, _PolyDense
+    from .rk import HermiteDense, PolyDense
 
-    if isinstance(dense, _PolyDense):
+    if isinstance(dense, PolyDense):
         h = dense.h
         A = h * dense.Q[:npos].T  # (q, npos): y = y0 + h Q θ^p
-    elif isinstance(dense, _HermiteDense):
+    elif isinstance(dense, HermiteDense):
         h = dense.h
         dx = dense.y1[:npos] - dense.y0[:npos]
         f0, f1 = h * dense.f0[:npos], h * dense.f1[:npos]

@@ -19,6 +19,8 @@ __all__ = [
     "RungeKutta",
     "RK4",
     "DormandPrince",
+    "PolyDense",
+    "HermiteDense",
     "StepFailed",
     "LAST_STEP_SLACK",
     "fixed_step_end",
@@ -267,11 +269,11 @@ class RungeKutta:
         f0, f1 = self.f_old, self.f
         if getattr(self, "P", None) is not None:
             Q = self.K.T @ self.P
-            return _PolyDense(t0, h, y0, Q)
-        return _HermiteDense(t0, h, y0, y1, f0, f1)
+            return PolyDense(t0, h, y0, Q)
+        return HermiteDense(t0, h, y0, y1, f0, f1)
 
 
-class _PolyDense:
+class PolyDense:
     """``y(t0 + θh) = y0 + h Q [θ, θ^2, ..., θ^p]`` (continuous RK extension)."""
 
     def __init__(self, t0, h, y0, Q):
@@ -283,7 +285,7 @@ class _PolyDense:
         return self.y0 + self.h * (self.Q @ theta**self.p)
 
 
-class _HermiteDense:
+class HermiteDense:
     """Cubic Hermite interpolant from the endpoint values and slopes (3rd order)."""
 
     def __init__(self, t0, h, y0, y1, f0, f1):

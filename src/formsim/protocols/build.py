@@ -34,6 +34,7 @@ __all__ = [
     "build_paper_protocol",
     "user_protocol",
     "aligned_offsets",
+    "olfati_saber_term",
 ]
 
 PROTOCOL_NAMES = ("paper", "linear-consensus", "olfati-saber")
@@ -85,7 +86,7 @@ def build_protocol(scenario: Scenario) -> Protocol:
         extra = (paper.reference,) if paper.reference is not None else ()
         nominal = SumProtocol("linear-consensus", (term, paper.obstacle, *extra), paper)
     else:
-        nominal = SumProtocol("olfati-saber", (_olfati_saber(scenario, paper),), paper)
+        nominal = SumProtocol("olfati-saber", (olfati_saber_term(scenario, paper),), paper)
     act = scenario.actuator
     if p.cbf:
         margin, d_min = p.option("cbf", "margin"), p.option("cbf", "d_min")
@@ -142,7 +143,8 @@ def _aligned_offsets(scenario: Scenario) -> np.ndarray:
     return p @ rot
 
 
-def _olfati_saber(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
+def olfati_saber_term(scenario: Scenario, paper: PaperProtocol) -> OlfatiSaberTerm:
+    """The scenario's Olfati-Saber law (Algorithm 3), its γ-agent at the initial centroid."""
     p = scenario.protocol
     opts = {k: p.option("olfati-saber", k) for k in PROTOCOL_OPTIONS["olfati-saber"] if k != "d"}
     d = p.option("olfati-saber", "d")

@@ -188,7 +188,7 @@ def protocol_parameters(scenario: Scenario) -> dict[str, Any]:
             out["paper.gamma"] = p.gamma
     else:
         opts = {k: p.option("olfati-saber", k) for k in PROTOCOL_OPTIONS["olfati-saber"]}
-        if opts["d"] is None:  # as formsim.protocols.build._olfati_saber
+        if opts["d"] is None:  # as formsim.protocols.build.olfati_saber_term
             h = scenario.formation.distances
             opts["d"] = float(h[h > 0].min()) if scenario.n > 1 else 1.0
         for g in ("alpha", "beta", "gamma"):  # as OlfatiSaberTerm.__init__
