@@ -302,3 +302,24 @@ def test_the_sensitivity_command_prints_and_writes_elasticities(tmp_path, capsys
     elasticity = float(rows[1].split(",")[5])
     assert elasticity == pytest.approx(g["protocol.a"] * sc.protocol.a / value, rel=1e-12)
     assert (out / "sensitivity.png").stat().st_size > 0
+
+
+def test_the_template_gradient_is_the_chain_rule_of_the_distances():
+    """``formation.template`` (the points formsim realises the shape with) against the
+    gradient in ``formation.distances``: ``∂m/∂p_i = Σ_j (∂m/∂h_ij + ∂m/∂h_ji) (p_i −
+    p_j) / h_ij``."""
+    sc = rk4("paper-b", 5.0)
+    value, g = J.value_and_grad(sc, "time_weighted_error", "formation.template")
+    value_h, grads_h = J.value_and_grad(sc, "time_weighted_error", "formation.distances")
+    assert value_h == pytest.approx(value, rel=1e-12)  # the points' distances, to rounding
+    gh = grads_h["formation.distances"]
+    p = sc.formation.points
+    h = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    np.fill_diagonal(h, 1.0)
+    sym = gh + gh.T
+    np.fill_diagonal(sym, 0.0)
+    want = ((sym / h)[:, :, None] * (p[:, None] - p[None])).sum(axis=1)
+    np.testing.assert_allclose(g["formation.template"], want, rtol=1e-9, atol=1e-12)
+    assert np.abs(want).max() > 0
+    with pytest.raises(FormsimError, match="^wrt: formation.distances and formation.template"):
+        J.value_and_grad(sc, "time_weighted_error", ("formation.distances", "formation.template"))

@@ -58,6 +58,7 @@ KEYS = (
     "protocol.gamma",
     "reference.gain",
     "formation.distances",
+    "formation.template",
     "agents.positions",
     "agents.velocities",
 )
@@ -131,6 +132,7 @@ class JaxRun:
             "protocol.gamma": float(sc.protocol.gamma),
             "reference.gain": float(ref.gain) if ref is not None else 0.0,
             "formation.distances": np.asarray(sc.formation.distances, dtype=float),
+            "formation.template": np.asarray(sc.formation.points, dtype=float),
             "agents.positions": np.asarray(sc.positions, dtype=float),
             "agents.velocities": np.asarray(sc.velocities, dtype=float),
             "obstacles.centers": np.array([o.center for o in obs], dtype=float).reshape(-1, d),
@@ -456,38 +458,65 @@ def _padded(steps: np.ndarray, t: np.ndarray):
 def extrema_of(run: JaxRun, scenario, out: dict, record):
     """The continuous-time minima (:class:`formsim.integrate.extrema.ExtremaTracker`) over
     the run's accepted steps, replayed (:func:`formsim.backends.jax_solve.replay`) and
-    handed to the numpy tracker step by step, up to the event in the step with one."""
-    from ..integrate.extrema import ExtremaTracker, position_coeffs
-    from ..integrate.rk import HermiteDense, PolyDense
+    handed to the numpy tracker, up to the event in the step with one.
+
+    Only the steps that may hold a minimum go to the tracker (a Python call each): a
+    step whose every pair distance and obstacle distance is bounded below, by its end
+    value less the tracker's own motion bound ``Σ_c c |A_c|``, by more than the least
+    value at any step end, cannot hold the run's minimum, so leaving it out changes
+    nothing the tracker returns (bar the count of capped searches). The last step
+    always goes (it sets the span's end)."""
+    from ..integrate.extrema import ExtremaTracker
     from .jax_solve import _P
 
     steps = out["steps"]
     obs = scenario.obstacles
     centers = np.array([o.center for o in obs], dtype=float).reshape(len(obs), run.d)
     tracker = ExtremaTracker(run.n, run.d, centers, [o.radius for o in obs])
-    y0 = np.concatenate(
-        [run.params["agents.positions"].ravel(), run.params["agents.velocities"].ravel()]
-    )
+    p = run.params
+    y0 = np.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
     tracker.start(float(run.t[0]), y0)
-    if steps.size:
-        pad, idx = _padded(steps, run.t)
-        _, _, (starts, ends, ya, yb, fa, fb, K) = _replayer(run, False)(
-            _arrays(run), run.params, pad, idx
-        )
-        starts, ends, ya, yb = map(np.asarray, (starts, ends, ya, yb))
-        fa, fb, K = map(np.asarray, (fa, fb, K))
-        npos = run.n * run.d
-        for k in range(steps.size):
-            t0, t1 = float(starts[k]), float(ends[k])
-            h = t1 - t0
-            if run.method == "dopri5":
-                dense = PolyDense(t0, h, ya[k], K[k].T @ _P)
-            else:
-                dense = HermiteDense(t0, h, ya[k], yb[k], fa[k], fb[k])
-            t_stop, y_stop = t1, yb[k]
-            if record is not None and k == steps.size - 1:
-                t_stop, y_stop = record.t, record.y
-            tracker.step(t0, t_stop, ya[k], y_stop, position_coeffs(dense, t0, t_stop, npos))
+    S = steps.size
+    if not S:
+        return tracker.result()
+    pad, idx = _padded(steps, run.t)
+    _, _, (starts, ends, ya, yb, fa, fb, K) = _replayer(run, False)(_arrays(run), p, pad, idx)
+    starts, ends, ya, yb, fa, fb = (np.asarray(a)[:S] for a in (starts, ends, ya, yb, fa, fb))
+    K = np.asarray(K)[:S]
+    n, d = run.n, run.d
+    npos = n * d
+    h = ends - starts
+    t_stop = ends.copy()
+    y_stop = yb.copy()
+    if record is not None:
+        t_stop[-1], y_stop[-1] = record.t, record.y
+    # A (S, q, npos): positions y0 + Σ_c A_c u^c on [t0, t_stop] (position_coeffs)
+    if run.method == "dopri5":
+        Q = np.einsum("skm,kc->smc", K, _P)  # (S, m, 4)
+        A = h[:, None, None] * np.transpose(Q[:, :npos, :], (0, 2, 1))
+    else:
+        dx = yb[:, :npos] - ya[:, :npos]
+        f0, f1 = h[:, None] * fa[:, :npos], h[:, None] * fb[:, :npos]
+        A = np.stack([f0, 3.0 * dx - 2.0 * f0 - f1, -2.0 * dx + f0 + f1], axis=1)
+    q = A.shape[1]
+    scale = ((t_stop - starts) / h)[:, None] ** np.arange(1, q + 1)[None, :]
+    A = A * scale[:, :, None]
+    Ax = A.reshape(S, q, n, d)
+    sigma = (np.arange(1, q + 1)[None, :, None] * np.linalg.norm(Ax, axis=-1)).sum(axis=1)
+    x_end = y_stop[:, :npos].reshape(S, n, d)
+    x_all = np.concatenate([p["agents.positions"][None], x_end])
+    need = np.zeros(S, dtype=bool)
+    need[-1] = True
+    if n > 1:
+        i, j = np.triu_indices(n, 1)
+        dist = np.linalg.norm(x_all[:, i] - x_all[:, j], axis=-1)
+        bound = dist.min()
+        need |= (dist[1:] - (sigma[:, i] + sigma[:, j]) <= bound).any(axis=1)
+    for c in centers:
+        dist = np.linalg.norm(x_all - c, axis=-1)
+        need |= (dist[1:] - sigma <= dist.min()).any(axis=1)
+    for k in np.flatnonzero(need):
+        tracker.step(float(starts[k]), float(t_stop[k]), ya[k], y_stop[k], A[k])
     return tracker.result()
 
 
@@ -597,6 +626,10 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     for (_, k), name in zip(keys, wrt, strict=True):
         if k is not None and not 0 <= k < run.m:
             raise FormsimError("wrt", f"{name}: the scenario has {run.m} obstacles")
+    if {"formation.distances", "formation.template"} <= set(wrt):
+        raise FormsimError(
+            "wrt", "formation.distances and formation.template are one parameter; name one"
+        )
     if metric not in METRICS:
         raise FormsimError("metric", f"unknown metric {metric!r}; use one of {', '.join(METRICS)}")
     if metric == "soft_min_clearance" and run.m == 0:
@@ -628,6 +661,8 @@ def _gradient(run: JaxRun, metric: str, names: tuple):
 
         def loss(free, s, p, pad, idx):
             q = dict(p, **free)
+            if "formation.template" in free:  # the distances of the template's points
+                q["formation.distances"] = _template_distances(q["formation.template"])
             ys = go(s, q, pad, idx)[0]
             xs = ys[:, : n * d].reshape(-1, n, d)
             vs = ys[:, n * d :].reshape(-1, n, d)
@@ -641,6 +676,16 @@ def _gradient(run: JaxRun, metric: str, names: tuple):
 
         _RUNNERS[key] = jax.jit(vg)
     return _RUNNERS[key]
+
+
+def _template_distances(points):
+    """``‖p_i − p_j‖`` of the template's points, 0 on the diagonal (its gradient too)."""
+    import jax.numpy as jnp
+
+    diff = points[:, None, :] - points[None, :, :]
+    sq = (diff * diff).sum(-1)
+    off = ~jnp.eye(points.shape[0], dtype=bool)
+    return jnp.where(off, jnp.sqrt(jnp.where(off, sq, 1.0)), 0.0)
 
 
 def check_finished(run: JaxRun, scenario, out: dict) -> None:
