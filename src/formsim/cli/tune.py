@@ -133,7 +133,34 @@ OBJECTIVE_HELP = (
     help="Worker processes running trials at once, sharing the storage.",
 )
 @click.option(
-    "--sampler", type=click.Choice(["tpe", "random", "qmc"]), default="tpe", show_default=True
+    "--method",
+    type=click.Choice(["optuna", "gradient"]),
+    default="optuna",
+    show_default=True,
+    help="optuna: Optuna's --sampler; gradient: Adam restarts on a smooth surrogate, "
+    "by the JAX engine (needs formsim[jax]; float ranges of gains only).",
+)
+@click.option(
+    "--sampler",
+    type=click.Choice(["tpe", "random", "qmc"]),
+    default=None,
+    help="Optuna's sampler with --method optuna (default tpe).",
+)
+@click.option(
+    "--restarts",
+    type=int,
+    default=None,
+    metavar="R",
+    help="With --method gradient: descents from seeded random starts, sharing --trials "
+    "(default 4).",
+)
+@click.option(
+    "--lr",
+    type=float,
+    default=None,
+    metavar="LR",
+    help="With --method gradient: Adam's learning rate in unit coordinates of each range "
+    "(log ranges in log space; default 0.05).",
 )
 @out_option("formsim-tune", help="Output directory.")
 @no_plots_option(help="Skip history.png and slice.png.")
@@ -157,13 +184,17 @@ def tune(
     storage,
     study,
     workers,
+    method,
     sampler,
+    restarts,
+    lr,
     out,
     no_plots,
     latex,
     quiet,
 ):
-    """Search SCENARIO's gains with Optuna; the study persists in a database.
+    """Search SCENARIO's gains with Optuna (or by gradients, --method gradient); the
+    study persists in a database.
 
     \b
     Examples:
@@ -174,6 +205,8 @@ def tune(
           --max-effort 1000 --max-peak-u 50 --latex
       formsim tune swarm-24 --param protocol.a=log:0.1:30 --storage \\
           postgresql://user:pass@db/optuna --study swarm --workers 4
+      formsim tune octahedron-3d --param protocol.a=log:0.1:100 --param \\
+          protocol.beta=log:0.1:100 --set time.method=rk4 --method gradient --trials 60
     """
     from ..studies.tune import TuneError, at_bounds, cost_text, success_text, top_table
     from ..studies.tune import tune as run_tune
@@ -197,6 +230,9 @@ def tune(
         study=study,
         workers=workers,
         sampler=sampler,
+        method=method,
+        restarts=restarts,
+        lr=lr,
         out=out,
         progress=not quiet,
         plots=not no_plots,
@@ -235,6 +271,8 @@ def _report(res, top_table, at_bounds, success_text, cost_text) -> None:
     failed = sum(r.state == "FAIL" for r in recs)
     feas = sum(r.feasible for r in recs)
     echo(f"  {feas} feasible, {len(recs) - feas - failed} infeasible, {failed} failed")
+    if res.method == "gradient":
+        echo(f"  gradient: {res.surrogate_runs} value_and_grad runs in this call")
     for line in top_table(p, recs, 5):
         echo("  " + line)
     if res.best is None:

@@ -3,7 +3,8 @@
 A *tuning problem* is a base scenario, a search space over its dotted keys
 (``protocol.a=log:0.01:30``), an objective over runs, a statistic over seeded initial
 states, and constraints. :func:`evaluate` scores one choice of values; :func:`tune`
-drives an Optuna study (TPE by default) whose trials live in an Optuna storage
+drives an Optuna study (TPE by default, or with ``method="gradient"`` Adam restarts on a
+smooth surrogate through the JAX engine) whose trials live in an Optuna storage
 (an SQLite file in the output directory unless ``storage`` says otherwise), so that a
 study can be stopped, resumed, and shared by several processes or machines. The best
 trial is the feasible completed trial of least value.
@@ -15,7 +16,8 @@ trials differ only in their gains. See ``docs/tuning.md``.
 Modules: :mod:`.space` (the search space), :mod:`.objective` (scores, statistic,
 constraints, :func:`evaluate`), :mod:`.problem` (the validated problem),
 :mod:`.storage` (Optuna storages and studies), :mod:`.run` (the optimisation loop and
-worker processes), :mod:`.worker` (a worker's entry point), :mod:`.records` (trials
+worker processes), :mod:`.gradient` (the gradient method), :mod:`.worker` (a worker's
+entry point), :mod:`.records` (trials
 read back), :mod:`.outputs` (``best.toml``, ``trials.csv``, ``summary.md``, ``top.tex``) and
 :mod:`.figures` (history and slice plots).
 """
@@ -45,7 +47,7 @@ from .outputs import (
 )
 from .problem import TuneProblem, make_problem
 from .records import TrialRecord, best_record, trial_records
-from .run import SAMPLERS, TuneError, TuneResult, tune
+from .run import METHODS, SAMPLERS, TuneError, TuneResult, tune
 from .space import PARAM_HELP, ParamSpec, parse_param
 from .storage import DEFINITION_ATTR, open_storage, storage_url
 
@@ -80,6 +82,7 @@ __all__ = [
     "OBJECTIVES",
     "TRIAL_METRICS",
     "SAMPLERS",
+    "METHODS",
     "PARAM_HELP",
     "DEFINITION_ATTR",
 ]

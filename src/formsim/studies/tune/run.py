@@ -1,8 +1,9 @@
 """Running a study: the optimisation loop, in this process or in worker processes.
 
 :func:`tune` opens (or continues) the study, runs its trials with :func:`_optimize`
-here or in ``workers`` processes (:mod:`.worker`) that share the storage, and writes
-the outputs (:mod:`.outputs`). A Ctrl-C lets the running trials finish first.
+here or in ``workers`` processes (:mod:`.worker`) that share the storage, or, with
+``method="gradient"``, with the descent of :mod:`.gradient` here, and writes the
+outputs (:mod:`.outputs`). A Ctrl-C lets the running trials finish first.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,10 +29,14 @@ from .outputs import write_outputs
 from .problem import TuneProblem, make_problem
 from .records import TrialRecord, best_record, trial_records
 from .storage import _open_study, open_storage, storage_url
+from .trials import progress_bar, stop_on, trial_fields
 
-__all__ = ["TuneError", "TuneResult", "tune", "SAMPLERS"]
+__all__ = ["TuneError", "TuneResult", "tune", "trial_fields", "SAMPLERS", "METHODS"]
 
 SAMPLERS = ("tpe", "random", "qmc")
+#: How :func:`tune` proposes trials: Optuna's samplers, or Adam restarts on a smooth
+#: surrogate (:mod:`.gradient`).
+METHODS = ("optuna", "gradient")
 #: The module a worker process runs (``python -m WORKER_MODULE PAYLOAD``).
 WORKER_MODULE = "formsim.studies.tune.worker"
 
@@ -65,6 +69,11 @@ class TuneResult:
     wall_s : float
         Seconds spent running trials in this call.
     interrupted : bool
+    method : str
+        ``"optuna"`` or ``"gradient"`` (:data:`METHODS`).
+    surrogate_runs : int
+        With ``method="gradient"``: the ``value_and_grad`` runs of this call (each
+        surrogate metric and initial state of each trial is one).
     """
 
     study: Any
@@ -77,6 +86,8 @@ class TuneResult:
     files: list[Path]
     wall_s: float
     interrupted: bool = False
+    method: str = "optuna"
+    surrogate_runs: int = 0
 
 
 def tune(
@@ -96,7 +107,10 @@ def tune(
     storage: str | None = None,
     study: str | None = None,
     workers: int = 1,
-    sampler: str = "tpe",
+    sampler: str | None = None,
+    method: str = "optuna",
+    restarts: int | None = None,
+    lr: float | None = None,
     out="formsim-tune",
     progress: bool = False,
     plots: bool = True,
@@ -120,7 +134,18 @@ def tune(
         exists continues, if it was made for the same problem.
     workers : int
         Processes running trials at once; they share the storage.
-    sampler : {"tpe", "random", "qmc"}
+    sampler : {"tpe", "random", "qmc"}, optional
+        Optuna's sampler (default ``"tpe"``); only with ``method="optuna"``.
+    method : {"optuna", "gradient"}
+        ``"gradient"``: ``restarts`` runs of Adam on a smooth surrogate of the objective,
+        through the JAX engine (:mod:`.gradient`; needs ``formsim[jax]``); every iterate
+        is scored by :func:`evaluate` and stored as a trial of the same study.
+    restarts : int, optional
+        With ``method="gradient"``: descents from seeded random starts (default 4);
+        ``trials`` is split between them.
+    lr : float, optional
+        With ``method="gradient"``: Adam's learning rate in the unit coordinates of the
+        search space (default 0.05: a step of about 5 % of each range).
     out : path
         Output directory.
     progress : bool
@@ -161,10 +186,27 @@ def tune(
     )
     trials = integer("--trials", trials, minimum=0)
     workers = integer("--workers", workers, minimum=1)
-    if sampler not in SAMPLERS:
+    if method not in METHODS:
         raise FormsimError(
-            "--sampler", f"unknown sampler {sampler!r}; choose from {', '.join(SAMPLERS)}"
+            "--method", f"unknown method {method!r}; choose from {', '.join(METHODS)}"
         )
+    if method == "gradient":
+        from .gradient import check_gradient
+
+        restarts, lr = check_gradient(
+            problem, trials=trials, restarts=restarts, lr=lr, workers=workers, sampler=sampler
+        )
+    else:
+        for label, given in (("--restarts", restarts), ("--lr", lr)):
+            if given is not None:
+                raise FormsimError(
+                    label, "applies to --method gradient only; drop it, or add --method gradient"
+                )
+        sampler = "tpe" if sampler is None else sampler
+        if sampler not in SAMPLERS:
+            raise FormsimError(
+                "--sampler", f"unknown sampler {sampler!r}; choose from {', '.join(SAMPLERS)}"
+            )
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise FormsimError("--out", f"{out} is a file; give a directory")
@@ -179,9 +221,16 @@ def tune(
     n_before = len(the_study.trials)
     t0 = time.perf_counter()
     interrupted = False
+    surrogate_runs = 0
     error: BaseException | None = None
     try:
-        if trials and workers == 1:
+        if trials and method == "gradient":
+            from .gradient import run_gradient
+
+            interrupted, surrogate_runs = run_gradient(
+                problem, spec, name, n_before, trials, restarts, lr, progress
+            )
+        elif trials and workers == 1:
             interrupted = _run_here(problem, spec, name, sampler, n_before, trials, progress)
         elif trials:
             interrupted = _run_workers(
@@ -197,7 +246,18 @@ def tune(
     best = best_record(records)
     files = write_outputs(the_study, problem, records, best, out, spec, plots=plots, latex=latex)
     result = TuneResult(
-        the_study, problem, records, best, n_before, len(records), spec, files, wall, interrupted
+        the_study,
+        problem,
+        records,
+        best,
+        n_before,
+        len(records),
+        spec,
+        files,
+        wall,
+        interrupted,
+        method,
+        surrogate_runs,
     )
     if error is not None:
         raise error
@@ -206,16 +266,8 @@ def tune(
     return result
 
 
-def _bar(total: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total, desc="tuning", unit="trial", disable=not enabled, leave=False, delay=0.5
-    )
-
-
 def _run_here(problem, spec, name, sampler, n_before, trials, progress) -> bool:
-    bar = _bar(trials, progress)
+    bar = progress_bar(trials, progress)
 
     def tick(study, trial):
         bar.update(1)
@@ -255,7 +307,7 @@ def _run_workers(problem, spec, name, sampler, n_before, trials, workers, progre
     # when it is not installed (a checkout on sys.path).
     pkg_root = str(Path(formsim.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
-    bar = _bar(trials, progress)
+    bar = progress_bar(trials, progress)
     stopping: list[int] = []
     procs: list = []
 
@@ -355,37 +407,14 @@ def _objective(problem: TuneProblem) -> Callable:
         except FormsimError as exc:
             trial.set_user_attr("error", str(exc))
             raise
-        trial.set_user_attr("formsim", ev.attrs())
-        for cname, c in zip(problem.constraint_names, ev.constraints, strict=True):
+        attrs, cons = trial_fields(problem, ev)
+        for key, val in attrs.items():
+            trial.set_user_attr(key, val)
+        for cname, c in cons.items():
             trial.set_constraint(cname, c)
         return ev.value
 
     return objective
-
-
-@contextmanager
-def _stop_on(signum: int, study, first_only: bool = True):
-    """While the block runs, signal ``signum`` stops ``study`` after its running trial.
-
-    A second ``signum`` raises KeyboardInterrupt at once (``first_only``). Not installed
-    off the main thread, where Python cannot take signals.
-    """
-    got: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield got
-        return
-
-    def handler(sig, frame):
-        if got and first_only:
-            raise KeyboardInterrupt
-        got.append(sig)
-        study.stop()
-
-    old = signal.signal(signum, handler)
-    try:
-        yield got
-    finally:
-        signal.signal(signum, old)
 
 
 def _optimize(
@@ -408,7 +437,7 @@ def _optimize(
     )
     # Ctrl-C lets the running trial finish, so that no trial is left RUNNING in the
     # storage (Optuna marks a trial FAIL only if the interrupt lands inside it).
-    with _stop_on(stop_signal, study) as got:
+    with stop_on(stop_signal, study) as got:
         study.optimize(
             _objective(problem),
             n_trials=n_trials,
