@@ -28,6 +28,9 @@ _PACKAGE = Path(__file__).resolve().parent.parent
 #: code or constants reach compiled kernels (model/shapes.py: the ShapePack the kernels
 #: build, backends/shapes.params_pack).
 SOURCES = ("backends", "integrate", "model/potentials.py", "model/shapes.py")
+#: Files in those folders that no kernel compiles: the JAX engine (an edit there must
+#: not make every process recompile the numba kernels).
+NOT_COMPILED = ("jax_engine.py", "jax_solve.py", "jax_rivals.py")
 
 
 @cache
@@ -37,7 +40,7 @@ def sources_stamp() -> str:
     for entry in SOURCES:
         path = _PACKAGE / entry
         files = sorted(path.glob("*.py")) if path.is_dir() else [path]
-        for f in files:
+        for f in (f for f in files if f.name not in NOT_COMPILED):
             digest.update(f.relative_to(_PACKAGE).as_posix().encode())
             digest.update(f.read_bytes())
     return digest.hexdigest()

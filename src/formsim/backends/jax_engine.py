@@ -446,9 +446,10 @@ def _replayer(run: JaxRun, checkpoint: bool):
 
 
 def _padded(steps: np.ndarray, t: np.ndarray):
-    """The step ends padded with empty steps to a multiple of 512 (fewer compilations),
-    and each sample's step: the first whose end is at or after it."""
-    size = max(512, -(-steps.size // 512) * 512)
+    """The step ends padded with empty steps to a power of two, at least 512 (a
+    compilation per size: few sizes), and each sample's step: the first whose end is
+    at or after it."""
+    size = max(512, 1 << int(np.ceil(np.log2(max(steps.size, 1)))))
     pad = np.full(size, steps[-1] if steps.size else t[0])
     pad[: steps.size] = steps
     idx = np.minimum(np.searchsorted(steps, t, side="left"), max(steps.size - 1, 0))
