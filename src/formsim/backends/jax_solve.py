@@ -377,24 +377,9 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
 
     c, (rows, valid, ends) = jax.lax.scan(interval, carry, t_eval[1:])
     y = jnp.concatenate([y0[None], jnp.where(valid[:, None], rows, 0.0)])
-    return dict(
-        y=y,
-        n_out=1 + jnp.sum(valid),
-        status=c["status"],
-        event=c["event"],
-        t_event=c["t_event"],
-        y_event=c["y_event"],
-        t=c["t"],
-        y_last=c["y"],
-        nfev=c["nfev"],
-        nsteps=c["nsteps"],
-        nrejected=c["nrej"],
-        floor=c["floor"],
-        t_window=c["t_window"],
-        pace=c["pace"],
-        ends=ends,
-        crowded=c["crowded"],
-    )
+    kept = ("status", "event", "t_event", "y_event", "t", "nfev", "nsteps", "floor")
+    out = {k: c[k] for k in (*kept, "t_window", "pace", "crowded")}
+    return dict(out, y=y, n_out=1 + jnp.sum(valid), y_last=c["y"], nrejected=c["nrej"], ends=ends)
 
 
 def replay(fun, t0, y0, steps, method: str, t_eval_idx, t_eval, checkpoint: bool = True):

@@ -106,7 +106,9 @@ def _figure(rows, gains, path: Path, name: str) -> None:
     for i in range(vals.shape[0]):
         for j in range(vals.shape[1]):
             text = "n/a" if not np.isfinite(vals[i, j]) else f"{vals[i, j]:+.3g}"
-            ax.text(j, i, text, ha="center", va="center", fontsize=8)
+            dark = np.isfinite(vals[i, j]) and abs(vals[i, j]) > 0.6 * lim
+            color = "white" if dark else "black"  # legible on the darkest cells
+            ax.text(j, i, text, ha="center", va="center", fontsize=8, color=color)
     ax.set_title(f"{name}: elasticity ∂ log m / ∂ log p")
     fig.colorbar(im, ax=ax)
     fig.savefig(path, dpi=110)
