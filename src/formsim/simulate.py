@@ -84,8 +84,10 @@ def simulate(
         than 1000 agents on a ``graph.knn`` graph, pairs ``"graph"``) runs on
         ``"sparse"`` (:mod:`formsim.backends.sparse_run`), the one engine that reads it;
         ``result.stats["backend"]`` says which ran. ``"jax"``: the differentiable engine
-        (:mod:`formsim.backends.jax_engine`, the optional extra ``formsim[jax]``; in
-        progress: the paper protocol with rk4 and still balls, runs that do not collide).
+        (:mod:`formsim.backends.jax_engine`, the optional extra ``formsim[jax]``): the
+        paper protocol and its rivals, rk4 and dopri5 with their events, still balls and
+        fixed graphs, equal to numba step for step (docs/jax.md); it refuses the rest in
+        one line.
     progress
         Called with the simulated time after every accepted step (numpy backend); the
         compiled loop reports from its waiting thread, about 20 times a second after the

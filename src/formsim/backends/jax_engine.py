@@ -1,19 +1,22 @@
-"""JAX twin of the paper protocol, a fixed-step RK4 under ``lax.scan``, and gradients of
-a run's metrics with respect to scenario keys (issue 18; work in progress).
+"""The JAX engine: a run of the paper protocol or a rival as arrays, solved by the traced
+driver of :mod:`.jax_solve`, and gradients of its metrics with respect to scenario keys
+(issue 18; docs/jax.md).
 
-Mirrors, term by term, :mod:`formsim.protocols.paper` (eqs. 10, 11, 15 and the
-reference term) on the formsim scenario's still ball obstacles, and
-:func:`formsim.integrate.rk.rk4_step` on the output grid (one step per output
-interval ``time.dt``, as formsim's ``rk4``). tests/test_jax_engine.py pins it to the
-numpy and numba backends to 1e-9 and its gradients to central differences of the numba
-backend.
+The paper law mirrors, term by term, :mod:`formsim.protocols.paper` (eqs. 10, 11, 15
+and the reference term) on the scenario's still ball obstacles (:func:`_terms`); the
+rivals are :mod:`.jax_rivals`. :func:`solve_run` and :func:`solve_batch` run formsim's
+rk4 and dopri5 with their events (:mod:`.jax_solve`); :func:`to_solution` turns a run
+into the driver's :class:`~formsim.integrate.Solution`, with the continuous-time minima
+(:func:`extrema_of`), for ``simulate(..., backend="jax")``. :func:`value_and_grad`
+differentiates a metric through the run's accepted steps, replayed under ``lax.scan``
+with a checkpoint per step. tests/test_jax_engine.py pins the runs to the numpy and
+numba backends (step for step, 1e-9) and the gradients to central differences of the
+numba backend.
 
-What it does not cover yet, each refused by :func:`check_supported` in one line: the
-rival protocols, saturation and the CBF filter, ``dopri5`` (adaptive steps with events),
-networks, changing worlds (switching or proximity graphs, moving or shaped obstacles),
-user laws and user kernels, sparse scenarios. A run that collides is not stopped at its
-event: :func:`value_and_grad` refuses a run whose samples come within an obstacle or
-closer than the collision distance.
+Refused by :func:`check_supported`, in one line naming the field: saturation and the
+CBF filter, networks, changing worlds (switching or proximity graphs, moving or shaped
+obstacles), user laws and user kernels, ``scipy:`` methods, sparse scenarios. A run
+that ends at an event or fails has no gradient (:func:`check_finished`).
 
 jax is optional (``pip install 'formsim[jax]'``); :func:`require_jax` names the extra.
 """
