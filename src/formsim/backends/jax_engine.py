@@ -199,7 +199,7 @@ def _arrays(run: JaxRun) -> dict:
     a = {"weights": run.weights, "adjacency": run.adjacency, "off": run.off.astype(float)}
     a["radius"], a["detection"], a["t"] = run.radius, run.detection, run.t
     if run.ref is not None:
-        a["ref_times"], a["ref_vel"], a["ref_mask"] = run.ref
+        a["ref_times"], a["ref_velocity"], a["ref_mask"] = run.ref
     if run.rival is not None:
         a["rival"] = run.rival
     a["num"] = {
@@ -253,21 +253,16 @@ def _terms(s: dict, p: dict, t, x, v, kernel: str):
     e = v[:, None, :] - v[None, :, :]
     psi = p["protocol.beta"] * e / (1.0 + (e * e).sum(-1, keepdims=True))
     u_v = -jnp.einsum("ij,ijk->ik", s["adjacency"], psi)
-    if s["radius"].shape[0]:
-        rel = x[:, None, :] - p["obstacles.centers"][None]
-        q = jnp.einsum("imk,imk->im", rel, rel)
-        r2, big2 = s["radius"] ** 2, s["detection"] ** 2
-        # the outer branch never sees the inner one's value: its gradient stays finite
-        safe_q = jnp.where(q > big2, 0.5 * (r2 + big2), q)
-        val = -2.0 * p["protocol.gamma"] * (big2 - r2) * (big2 - safe_q) / (safe_q - r2) ** 3
-        coef_o = jnp.where(q > big2, 0.0, 2.0 * val)
-        u_o = -jnp.einsum("im,imk->ik", coef_o, rel)
+    if s["radius"].shape[0]:  # the paper's obstacle term, which the rivals keep too
+        from .jax_rivals import _paper_obstacle
+
+        u_o = _paper_obstacle(s, p, x)
     else:
         u_o = jnp.zeros_like(x)
-    if "ref_times" in s:
-        vel = s["ref_vel"]
-        vref = jnp.stack([jnp.interp(t, s["ref_times"], vel[:, k]) for k in range(vel.shape[1])])
-        u_r = -p["reference.gain"] * (v - vref[None, :]) * s["ref_mask"][:, None]
+    if "ref_times" in s:  # the reference term, as the rivals keep it too
+        from .jax_rivals import _paper_reference
+
+        u_r = _paper_reference(s, p, t, v)
     else:
         u_r = jnp.zeros_like(x)
     return u_x, u_v, u_o, u_r
