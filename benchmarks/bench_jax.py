@@ -1,6 +1,6 @@
 """The JAX engine's speed beside the numba backend's, measured in one process and run.
 
-    python benchmarks/bench_jax.py [--runs 64] [--json FILE]
+    python benchmarks/bench_jax.py [--runs 64] [--json FILE] [--part all|network]
 
 What it times (every figure a median of ``--repeats`` calls after the first, the first
 call's time reported as its own row: tracing and XLA compilation included):
@@ -12,7 +12,9 @@ call's time reported as its own row: tracing and XLA compilation included):
   ``jax_engine.lockstep``) and, forced, as one ``vmap``;
 * ``value_and_grad`` of the final formation error in ``protocol.a`` and
   ``protocol.beta`` (30 s), and the compiled program's temporary memory
-  (``Compiled.memory_analysis()``) with and without a checkpoint per step.
+  (``Compiled.memory_analysis()``) with and without a checkpoint per step;
+* the same ``simulate`` with sampled and with delayed links (:data:`NETWORKS`), and
+  ``value_and_grad`` through them with its memory.
 
 Needs the optional extra (``pip install 'formsim[jax]'``).
 """
@@ -48,6 +50,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--runs", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--part", choices=("all", "network"), default="all")
     args = ap.parse_args(argv)
 
     import jax
@@ -62,6 +65,9 @@ def main(argv=None) -> dict:
         print(f"{name:<62} {value:>10.4g} {unit}", flush=True)
 
     fs.simulate(fs.load_scenario("paper-b", {"time.t_final": 1.0}), backend="numba")  # load
+    if args.part == "network":
+        _network_rows(fs, J, jax, row, args.repeats)
+        return _report(args, jax, rows)
     rng = np.random.default_rng(np.random.SeedSequence(2026))
     for method in ("dopri5", "rk4"):
         sc = fs.load_scenario("paper-b", {"time.t_final": 30.0, "time.method": method})
@@ -115,6 +121,12 @@ def main(argv=None) -> dict:
             mem = fn.lower(J._arrays(run), run.params, free, pad, idx).compile()
             temp = mem.memory_analysis().temp_size_in_bytes
             row(f"value_and_grad {method}: temporary memory, checkpoint={ck}", temp / 2**20, "MiB")
+    _network_rows(fs, J, jax, row, args.repeats)
+    return _report(args, jax, rows)
+
+
+def _report(args, jax, rows) -> dict:
+    """The rows with the machine's facts, written to ``--json`` if given."""
     info = {
         "machine": platform.processor() or platform.machine(),
         "python": platform.python_version(),
@@ -127,6 +139,46 @@ def main(argv=None) -> dict:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(info, f, indent=2)
     return info
+
+
+#: The networks timed (docs/equations.md §11.1-11.4), on paper-b for 30 s.
+NETWORKS = {
+    "sampled links (T_s 0.1 s, 20% loss)": {"network.period": 0.1, "network.loss": 0.2},
+    "delayed links (0.2 s)": {"network.delay": 0.2},
+}
+
+
+def _network_rows(fs, J, jax, row, repeats: int) -> None:
+    """``simulate`` with a network, jax against numba, and ``value_and_grad`` through it
+    with the temporary memory of its compiled program (the delay history kept once per
+    checkpointed step, held to what the run used: ``jax_engine._ring_for``)."""
+    for label, net in NETWORKS.items():
+        for method in ("dopri5", "rk4"):
+            sc = fs.load_scenario("paper-b", {"time.t_final": 30.0, "time.method": method, **net})
+            name = f"network {label} {method}"
+            row(
+                f"{name}: jax first call", _first(lambda sc=sc: fs.simulate(sc, backend="jax")), "s"
+            )
+            jx = _median(lambda sc=sc: fs.simulate(sc, backend="jax"), repeats)
+            nb = _median(lambda sc=sc: fs.simulate(sc, backend="numba"), repeats)
+            row(f"{name}: simulate, jax compiled", jx, "s")
+            row(f"{name}: simulate, numba", nb, "s")
+            row(f"{name}: jax / numba", jx / nb, "x")
+            if method != "rk4":
+                continue
+            keys = ("protocol.a", "protocol.beta")
+            grad = partial(J.value_and_grad, sc, "formation_error", keys)
+            grad()
+            row(f"{name}: value_and_grad, compiled", _median(grad, repeats), "s")
+            run = J.prepare(sc)
+            out = J.solve_run(run)
+            pad, idx = J._padded(out["steps"], run.t)
+            ring = J._ring_for(run, out["steps"])
+            free = {k: jax.numpy.asarray(run.params[k]) for k in keys}
+            fn = J._gradient(run, "formation_error", tuple(sorted(free)), ring)
+            mem = fn.lower(J._arrays(run), run.params, free, pad, idx).compile()
+            temp = mem.memory_analysis().temp_size_in_bytes / 2**20
+            row(f"{name}: value_and_grad temporary memory ({out['steps'].size} steps)", temp, "MiB")
 
 
 def _gradient_program(J, run, checkpoint: bool):

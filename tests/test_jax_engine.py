@@ -183,7 +183,6 @@ def test_no_gradient_through_a_collision():
         ({"time.method": "scipy:RK45"}, "time.method"),
         ({"protocol.name": "paper+cbf"}, "protocol.name"),
         ({"actuator.u_max": 5.0}, "actuator.u_max"),
-        ({"network.delay": 0.1}, "network"),
         ({"obstacles[0].velocity": [0.1, 0.0]}, "world"),
     ],
 )

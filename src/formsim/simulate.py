@@ -204,7 +204,7 @@ def _simulate_jax(scenario: Scenario) -> Result:
     loop = ClosedLoop(scenario)
     sol = jax_engine.to_solution(run, scenario, out, loop)
     wall = _time.perf_counter() - start
-    result = _package(scenario, loop, sol, wall, "jax")
+    result = _package(scenario, loop, sol, wall, "jax", jax_engine.network_state(run, out))
     result.stats["compiled"] = None
     result.stats["fallback"] = None
     return result
@@ -393,7 +393,9 @@ def _series(scenario, protocol, t, x, v, filtered: bool, engine: str, network=No
     Either way a CBF filter's ``infeasible`` grows by the samples where it was infeasible
     (of the ideal filter on the true state, with a network).
     """
-    if engine == "numba":
+    # the inputs a network applied are replayed by the compiled series only (numba is
+    # installed with formsim): a jax run with a network takes them too
+    if engine == "numba" or (engine == "jax" and network is not None):
         from .backends import series as _compiled_series
 
         if _compiled_series.supported(scenario):
@@ -669,7 +671,7 @@ def _batch_jax(runs: list, block: int):
         for sc, run, out in zip(part, jruns, outs, strict=True):
             loop = ClosedLoop(sc)
             sol = jax_engine.to_solution(run, sc, out, loop)
-            result = _package(sc, loop, sol, wall, "jax")
+            result = _package(sc, loop, sol, wall, "jax", jax_engine.network_state(run, out))
             result.stats["compiled"] = None
             result.stats["fallback"] = None
             yield result

@@ -38,6 +38,7 @@ __all__ = [
     "solve_run",
     "solve_batch",
     "to_solution",
+    "network_state",
     "check_finished",
 ]
 
@@ -82,7 +83,6 @@ def require_jax():
 
 def check_supported(scenario) -> None:
     """Refuse, in one line naming the field, what this engine does not run."""
-    from ..model.network import network_active
     from ..model.world import world_active
     from ..protocols.user import is_user_name
 
@@ -111,11 +111,6 @@ def check_supported(scenario) -> None:
             "world",
             "switching or proximity graphs, moving or shaped obstacles are not in the jax "
             "engine; use numba",
-        )
-    elif network_active(scenario):
-        why = (
-            "network",
-            "delays, sampled links, loss and noise are not in the jax engine; use numba",
         )
     if why is not None:
         raise FormsimError(*why)
@@ -173,6 +168,17 @@ class JaxRun:
             events.append("coincide")
         self.events = tuple(events)
         self.rival = None
+        #: the network (docs/equations.md §11.1-11.4): its plan, drawn from [network]
+        #: seed as for the numba engine, and its traced form (:mod:`.jax_network`)
+        self.plan = self.net = None
+        from ..model.network import check_network_work, network_active, network_plan
+
+        if network_active(sc):
+            from .jax_network import net_arrays
+
+            self.plan = network_plan(sc)
+            check_network_work(self.plan, sc, self.t.size)
+            self.net = net_arrays(self.plan, float(self.t[0]), n, d, self.max_steps)
         #: the keys value_and_grad takes (besides obstacles[k].center)
         self.keys = KEYS
         if self.law != "paper":
@@ -202,6 +208,8 @@ def _arrays(run: JaxRun) -> dict:
         a["ref_times"], a["ref_velocity"], a["ref_mask"] = run.ref
     if run.rival is not None:
         a["rival"] = run.rival
+    if run.net is not None:
+        a["net"] = run.net[1]
     a["num"] = {
         "rtol": run.rtol,
         "atol": run.atol,
@@ -231,6 +239,48 @@ def _rhs(s: dict, p: dict, kernel: str, law: str, n: int, d: int):
         return jnp.concatenate([v.ravel(), _input(s, p, t, x, v, kernel, law).ravel()])
 
     return f
+
+
+def _net_rhs(s: dict, p: dict, run: JaxRun, cfg):
+    """``f(t, y, state)`` of a run with a network (docs/equations.md §11): each agent's
+    input is its own row of the law on its own view (:func:`.jax_network.views`: held
+    packets or delayed states), plus the actuator's disturbance of the hold period; the
+    twin of ``dense._net_apply``."""
+    import jax
+    import jax.numpy as jnp
+
+    from .jax_network import disturbance, views
+
+    n, d = run.n, run.d
+    a = s["net"]
+
+    def f(t, y, st):
+        x, v = y[: n * d].reshape(n, d), y[n * d :].reshape(n, d)
+        if cfg.mode == 0:
+            u = _input(s, p, t, x, v, run.kernel, run.law)
+        else:
+            seen = views(cfg, a, st, run.method, t, y, n, d)
+
+            def own(i, yv):
+                xv, vv = yv[: n * d].reshape(n, d), yv[n * d :].reshape(n, d)
+                return _input(s, p, t, xv, vv, run.kernel, run.law)[i]
+
+            u = jax.vmap(own)(jnp.arange(n), seen)
+        noise = disturbance(cfg, a, st)
+        if noise is not None:
+            u = u + noise
+        return jnp.concatenate([v.ravel(), u.ravel()])
+
+    return f
+
+
+def _fun(s: dict, p: dict, run: JaxRun, cfg=None):
+    """The run's right-hand side and the network argument of :mod:`.jax_solve`;
+    ``cfg``: the network's :class:`~.jax_network.NetConfig`, if not the run's."""
+    if run.net is None:
+        return _rhs(s, p, run.kernel, run.law, run.n, run.d), None
+    cfg = run.net[0] if cfg is None else cfg
+    return _net_rhs(s, p, run, cfg), (cfg, s["net"])
 
 
 def _terms(s: dict, p: dict, t, x, v, kernel: str):
@@ -280,7 +330,9 @@ STEP_ROOM = 4
 def _solver(run: JaxRun, room: int, batched: bool = False):
     """The jitted :func:`formsim.backends.jax_solve.solve` of the run's kind: one per
     method, events, kernel, law and room (jax caches by the inputs' shapes)."""
+    netcfg = None if run.net is None else run.net[0]
     key = ("solve", run.method, run.events, run.kernel, run.law, run.n, run.d, room, batched)
+    key += (netcfg,)
     if key not in _RUNNERS:
         jax = require_jax()
         import jax.numpy as jnp
@@ -291,10 +343,10 @@ def _solver(run: JaxRun, room: int, batched: bool = False):
         n, d = run.n, run.d
 
         def one(s, p):
-            fun = _rhs(s, p, run.kernel, run.law, n, d)
+            fun, net = _fun(s, p, run)
             y0 = jnp.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
             return solve(
-                fun, s["t"], y0, cfg, s["num"], n, d, p["obstacles.centers"], s["radius"], room
+                fun, s["t"], y0, cfg, s["num"], n, d, p["obstacles.centers"], s["radius"], room, net
             )
 
         _RUNNERS[key] = jax.jit(jax.vmap(one) if batched else one)
@@ -329,8 +381,12 @@ def lockstep(run: JaxRun) -> bool:
     steps as the run that needs the most. Fixed steps (rk4) are in lockstep anyway; on
     a GPU the lanes are there to be used; but adaptive runs on the CPU cores go faster
     one after the other, each run its own jitted loop (docs/jax.md has the figures).
+    Runs with delayed continuous links go one by one everywhere: their delay history
+    rides in the loop's carry, which a vmapped loop would copy at every trial step.
     """
     jax = require_jax()
+    if run.net is not None and run.net[0].mode == 1:
+        return False
     return run.method == "rk4" or jax.default_backend() != "cpu"
 
 
@@ -406,6 +462,10 @@ def to_solution(run: JaxRun, scenario, out: dict, loop, extrema: bool = True):
     elif status == "initial_nonfinite":
         word = "failed"
         message = Outcome.INITIAL_NONFINITE.message(t=float(run.t[0]))
+    elif status == "history":
+        word = "failed"
+        message = Outcome.HISTORY_OVERFLOW.message(t=t_stop, capacity=run.net[0].C)
+        failure = (t_stop, y_stop.copy())
     ex = None
     if extrema and word != "failed" and status != "initial_nonfinite":
         ex = extrema_of(run, scenario, out, record)
@@ -423,9 +483,32 @@ def to_solution(run: JaxRun, scenario, out: dict, loop, extrema: bool = True):
     )
 
 
-def _replayer(run: JaxRun, checkpoint: bool):
-    """The jitted :func:`formsim.backends.jax_solve.replay` of the run's kind."""
-    key = ("replay", run.method, run.kernel, run.law, run.n, run.d, checkpoint)
+def network_state(run: JaxRun, out: dict):
+    """``(plan, state)`` of a run with a network, as ``simulate`` packages the numba
+    engine's: a :class:`~formsim.backends.network.NetState` holding what the series
+    replay (the broadcast states of sampled links, the delayed states at the samples of
+    continuous links) from the raw run ``out``; None without a network."""
+    if run.plan is None:
+        return None
+    from .network import net_state
+
+    p = run.params
+    y0 = np.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
+    q = net_state(run.plan, float(run.t[0]), y0, run.n, run.d, run.max_steps, run.t.size)
+    if "sent" in out:
+        q.sent[:] = out["sent"]
+    if "rec_dly" in out:
+        q.rec_dly[:] = out["rec_dly"]
+    return run.plan, q
+
+
+def _replayer(run: JaxRun, checkpoint: bool, ring: int | None = None):
+    """The jitted :func:`formsim.backends.jax_solve.replay` of the run's kind; ``ring``:
+    the delay history's capacity, if not the run's (:func:`_ring_for`)."""
+    netcfg = None if run.net is None else run.net[0]
+    if ring is not None:
+        netcfg = netcfg._replace(C=ring)
+    key = ("replay", run.method, run.kernel, run.law, run.n, run.d, checkpoint, netcfg)
     if key not in _RUNNERS:
         jax = require_jax()
         import jax.numpy as jnp
@@ -435,12 +518,25 @@ def _replayer(run: JaxRun, checkpoint: bool):
         n, d = run.n, run.d
 
         def go(s, p, steps, idx):
-            fun = _rhs(s, p, run.kernel, run.law, n, d)
+            fun, net = _fun(s, p, run, netcfg)
             y0 = jnp.concatenate([p["agents.positions"].ravel(), p["agents.velocities"].ravel()])
-            return replay(fun, s["t"][0], y0, steps, run.method, idx, s["t"], checkpoint)
+            return replay(fun, s["t"][0], y0, steps, run.method, idx, s["t"], checkpoint, net, n, d)
 
         _RUNNERS[key] = go if checkpoint else jax.jit(go)
     return _RUNNERS[key]
+
+
+def _ring_for(run: JaxRun, steps: np.ndarray) -> int | None:
+    """The delay history a replay of these steps needs (continuous links with delays;
+    else None): the most steps a stage's look back of ``τ_max`` spans, with a margin, to
+    a power of two. A gradient's checkpoints keep the ring once per step, so it is held
+    to what the run used rather than the solver's bound (:data:`~.network.HISTORY_MIN`)."""
+    if run.net is None or run.net[0].mode != 1 or not steps.size:
+        return None
+    starts = np.concatenate([[run.t[0]], steps[:-1]])
+    back = np.searchsorted(starts, starts - run.net[1]["tau_max"], side="right") - 1
+    need = int((np.arange(starts.size) - np.maximum(back, 0)).max()) + 4
+    return min(1 << int(np.ceil(np.log2(need))), run.net[0].C)
 
 
 def _padded(steps: np.ndarray, t: np.ndarray):
@@ -633,11 +729,18 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
         raise FormsimError("metric", f"unknown metric {metric!r}; use one of {', '.join(METRICS)}")
     if metric == "soft_min_clearance" and run.m == 0:
         raise FormsimError("metric", "soft_min_clearance needs an obstacle; the scenario has none")
+    if metric == "control_effort" and run.net is not None:
+        raise FormsimError(
+            "metric",
+            "control_effort of a run with [network] needs the inputs each agent applied on "
+            "its own view, which the gradient's replay does not rebuild; use another metric",
+        )
     out = solve_run(run)
     check_finished(run, scenario, out)
     pad, idx = _padded(out["steps"], run.t)
     free = {base: jax.numpy.asarray(run.params[base]) for base, _ in keys}
-    value, grads = _gradient(run, metric, tuple(sorted(free)))(
+    ring = _ring_for(run, out["steps"])
+    value, grads = _gradient(run, metric, tuple(sorted(free)), ring)(
         _arrays(run), run.params, free, pad, idx
     )
     result = {}
@@ -647,15 +750,17 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     return float(value), result
 
 
-def _gradient(run: JaxRun, metric: str, names: tuple):
+def _gradient(run: JaxRun, metric: str, names: tuple, ring: int | None = None):
     """The jitted value and gradient of ``metric`` in the parameters ``names``, on the
     run's accepted steps (:func:`formsim.backends.jax_solve.replay`, each step a
-    ``jax.checkpoint``)."""
+    ``jax.checkpoint``; a delay history of ``ring`` steps)."""
+    netcfg = None if run.net is None else run.net[0]
     key = ("grad", run.method, run.kernel, run.law, run.n, run.d, run.m, metric, names)
+    key += (netcfg, ring)
     if key not in _RUNNERS:
         jax = require_jax()
 
-        go = _replayer(run, True)
+        go = _replayer(run, True, ring)
         n, d = run.n, run.d
 
         def loss(free, s, p, pad, idx):

@@ -46,6 +46,7 @@ STATUS = {
     5: "max_steps",
     6: "stalled",
     7: "initial_nonfinite",
+    8: "history",
 }
 
 _DP = DormandPrince
@@ -169,8 +170,16 @@ def _initial_step(jnp, fun, t0, y, f, t_end, rtol, atol, order):
     return jnp.where(bad, 0.0, h)
 
 
-def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radius, room: int):
+def solve(
+    fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radius, room: int, net=None
+):
     """Integrate ``dy/dt = fun(t, y)`` on the output grid ``t_eval``, traced.
+
+    ``net``: None, or ``(config, arrays)`` of :func:`formsim.backends.jax_network.net_arrays`
+    for a run with a network (docs/equations.md §11.1-11.4); ``fun`` is then
+    ``fun(t, y, state)`` on the network's traced state, every step is capped at the
+    smallest delay and lands on the plan's next breakpoint, and at each breakpoint the
+    broadcasts, arrivals and actuator periods fall due, as in ``dense._run``.
 
     ``num`` holds ``rtol``, ``atol``, ``dt``, ``max_steps`` and ``dmin`` (the collision
     distance) as arrays; ``centers`` ``(k, d)`` and ``radius`` ``(k,)`` the obstacles.
@@ -186,10 +195,18 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
     stopped, ``nfev``, ``nsteps``, ``nrejected``, ``floor`` (for an underflow's
     message), ``t_window`` and ``pace`` (for a stall's), ``ends`` ``(T - 1, room)``: the
     ends of the steps accepted in each interval (``inf`` past them; for :func:`replay`),
-    and ``crowded``: an interval held more than ``room`` of them.
+    and ``crowded``: an interval held more than ``room`` of them. With a network, also
+    ``sent`` (the broadcast states, sampled links) and ``rec_dly`` ``(T, L, m)`` (the
+    delayed states at each sample, continuous links), for the series.
     """
     import jax
     import jax.numpy as jnp
+
+    from .jax_network import breakpoint as net_breakpoint
+    from .jax_network import delayed as net_delayed
+    from .jax_network import land as net_land
+    from .jax_network import push as net_push
+    from .jax_network import start as net_start
 
     method, names = cfg.method, cfg.events
     rtol, atol, dt, max_steps = num["rtol"], num["atol"], num["dt"], num["max_steps"]
@@ -197,7 +214,17 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
     t_eval = jnp.asarray(t_eval)
     t0, t_end = t_eval[0], t_eval[-1]
     y0 = jnp.asarray(y0)
-    f0 = fun(t0, y0)
+    if net is None:
+        ncfg = arrays = None
+        st0 = {}
+
+        def F(t, y, st):
+            return fun(t, y)
+    else:
+        ncfg, arrays = net
+        st0 = net_start(ncfg, arrays, y0, n, d)
+        F = fun
+    f0 = F(t0, y0, st0)
     step_fn = _dp_step if adaptive else _rk4_step
     n_k = 7 if adaptive else 4
     exponent = -1.0 / (4 + 1)
@@ -206,8 +233,10 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
     def g_of(y):
         return _g_values(jnp, names, n, d, y, centers, radius, num["dmin"])
 
+    # with delays the estimate's trial stage must not look ahead of the history
+    t_bound = t_end if net is None else jnp.minimum(t_end, t0 + arrays["tau_min"])
     h_init = (
-        _initial_step(jnp, fun, t0, y0, f0, t_end, rtol, atol, _DP.order)
+        _initial_step(jnp, lambda t, y: F(t, y, st0), t0, y0, f0, t_bound, rtol, atol, _DP.order)
         if adaptive
         else jnp.asarray(dt, dtype=float)
     )
@@ -221,6 +250,7 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
         ha=1.0,
         ya=y0,
         fa=f0,
+        fb=f0,  # its end slope (f jumps at a breakpoint after it)
         K=jnp.zeros((n_k, y0.shape[0])),
         h=h_init,
         rejected=False,
@@ -239,6 +269,8 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
         ends=jnp.full((room,), inf),
         n_ends=0,
         crowded=False,
+        kfix=0,  # fixed steps on the grid (a step cut by a breakpoint is not one)
+        net=st0,
     )
     carry = _strong(jax, jnp, carry)
 
@@ -256,17 +288,27 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
             tm = jnp.maximum(jnp.abs(t), jnp.abs(t_end))
             floor = 10 * (jnp.nextafter(tm, inf) - tm)
             h = c["h"]
+            if net is not None:  # every stage's t - τ within the accepted history (§11.1)
+                h = jnp.minimum(h, arrays["tau_min"])
             under = h < floor
             t_new = t + h
             t_new = jnp.where((t_new > t_end) | (t_end - t_new < min_step), t_end, t_new)
+            if net is not None:  # land on the next breakpoint
+                t_new = net_land(ncfg, arrays, c["net"], t_new, min_step)
+            kfix = c["kfix"]
         else:
             floor = 0.0
             under = False
-            k = c["nsteps"] + 1
-            t_new = jnp.minimum(t0 + k * dt, t_end)
+            kfix = c["kfix"] + 1
+            t_new = jnp.minimum(t0 + kfix * dt, t_end)
             t_new = jnp.where(t_end - t_new < LAST_STEP_SLACK * dt, t_end, t_new)
+            if net is not None:  # a breakpoint first: the grid point next
+                t_land = net_land(ncfg, arrays, c["net"], t_new, 0.0)
+                kfix = jnp.where(t_land < t_new, kfix - 1, kfix)
+                t_new = t_land
         h = t_new - t
-        y_new, f_new, K = step_fn(jnp, fun, t, y, f, h)
+        st = c["net"]
+        y_new, f_new, K = step_fn(jnp, lambda tt, yy: F(tt, yy, st), t, y, f, h)
         if adaptive:
             scale = atol + jnp.maximum(jnp.abs(y), jnp.abs(y_new)) * rtol
             err = _rms(jnp, h * (_E @ K) / scale)
@@ -286,6 +328,12 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
         finite = jnp.isfinite(y_new).all() & jnp.isfinite(f_new).all()
         nonfinite = accept & ~finite
         accept = accept & finite
+        history = jnp.asarray(False)
+        if net is not None:  # the delayed links read the step from now on
+            st = net_push(ncfg, arrays, st, method, t, h, y, y_new, f, f_new, K, accept)
+            if ncfg.mode == 1:  # the ring is full of steps still needed: the run fails
+                history = accept & st["overflow"]
+                accept = accept & ~history
 
         # events on the accepted step: probes, then the first bracket's crossing
         def dense(tt):
@@ -328,26 +376,38 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
             e_first, t_ev, y_ev, g_new = 0, inf, y_new, c["g_prev"]
         done = accept & (t_new >= t_end)
         status = jnp.select(
-            [over, stalled, under, nonfinite, has_event, done], [5, 6, 3, 4, 2, 1], 0
+            [over, stalled, under, nonfinite, history, has_event, done], [5, 6, 3, 4, 8, 2, 1], 0
         )
+        f_next, jumps = f_new, 0
+        if net is not None:
+            # broadcasts, arrivals, a new actuator period (§11.2-11.4): f(t, y) jumps
+            def reach(s):
+                return net_breakpoint(ncfg, arrays, s, t_new, y_new, n, d)
+
+            st, jumped = jax.lax.cond(
+                accept & ~has_event, reach, lambda s: (s, jnp.asarray(False)), st
+            )
+            f_next = jax.lax.cond(jumped, lambda: F(t_new, y_new, st), lambda: f_new)
+            jumps = jnp.where(jumped, 1, 0)
         slot = jnp.minimum(c["n_ends"], room - 1)
         value = jnp.where(accept, t_new, c["ends"][slot])
         trying = ~stop
         return dict(
             t=jnp.where(accept, t_new, t),
             y=jnp.where(accept, y_new, y),
-            f=jnp.where(accept, f_new, f),
+            f=jnp.where(accept, f_next, f),
             ta=jnp.where(accept, t, c["ta"]),
             ha=jnp.where(accept, h, c["ha"]),
             ya=jnp.where(accept, y, c["ya"]),
             fa=jnp.where(accept, f, c["fa"]),
+            fb=jnp.where(accept, f_new, c["fb"]),
             K=jnp.where(accept, K, c["K"]),
             h=jnp.where(accept, h_acc, jnp.where(trying, h_rej, c["h"])),
             rejected=jnp.where(accept, False, trying & ~ok),
             fresh=accept,
-            nsteps=c["nsteps"] + jnp.where(accept, 1, 0),
+            nsteps=c["nsteps"] + jnp.where(accept | history, 1, 0),  # numba counts that one
             nrej=c["nrej"] + jnp.where(trying & ~ok, 1, 0),
-            nfev=c["nfev"] + jnp.where(trying, 6 if adaptive else 4, 0),
+            nfev=c["nfev"] + jnp.where(trying, 6 if adaptive else 4, 0) + jumps,
             status=status,
             event=jnp.where(has_event, e_first, c["event"]),
             t_event=jnp.where(has_event, t_ev, c["t_event"]),
@@ -359,6 +419,8 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
             ends=jax.lax.dynamic_update_slice(c["ends"], value[None], (slot,)),
             n_ends=c["n_ends"] + jnp.where(accept, 1, 0),
             crowded=c["crowded"] | (accept & (c["n_ends"] >= room)),
+            kfix=jnp.where(accept, kfix, c["kfix"]),
+            net=st,
         )
 
     def interval(c, tk):
@@ -371,18 +433,38 @@ def solve(fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radi
         )
         # the driver's rule: samples up to the step's end, before an event strictly earlier
         valid = jnp.where(c["status"] == 2, tk < c["t_event"], tk <= c["t"])
-        row = _dense(jnp, method, c["ta"], c["ha"], c["ya"], c["y"], c["fa"], c["f"], c["K"], tk)
+        row = _dense(jnp, method, c["ta"], c["ha"], c["ya"], c["y"], c["fa"], c["fb"], c["K"], tk)
         row = jnp.where(tk == c["t"], c["y"], row)
-        return c, (row, valid, c["ends"])
+        rec = ()
+        if net is not None and ncfg.mode == 1:  # the delayed states at the sample
+            rec = net_delayed(ncfg, arrays, c["net"], method, tk)
+        return c, (row, valid, c["ends"], rec)
 
-    c, (rows, valid, ends) = jax.lax.scan(interval, carry, t_eval[1:])
+    c, (rows, valid, ends, rec) = jax.lax.scan(interval, carry, t_eval[1:])
     y = jnp.concatenate([y0[None], jnp.where(valid[:, None], rows, 0.0)])
     kept = ("status", "event", "t_event", "y_event", "t", "nfev", "nsteps", "floor")
     out = {k: c[k] for k in (*kept, "t_window", "pace", "crowded")}
+    if net is not None and ncfg.mode == 2:
+        out["sent"] = c["net"]["sent"]
+    if net is not None and ncfg.mode == 1:  # before t0 + τ the initial state held still
+        first = jnp.broadcast_to(y0, (1, ncfg.L, y0.shape[0]))
+        out["rec_dly"] = jnp.concatenate([first, rec])
     return dict(out, y=y, n_out=1 + jnp.sum(valid), y_last=c["y"], nrejected=c["nrej"], ends=ends)
 
 
-def replay(fun, t0, y0, steps, method: str, t_eval_idx, t_eval, checkpoint: bool = True):
+def replay(
+    fun,
+    t0,
+    y0,
+    steps,
+    method: str,
+    t_eval_idx,
+    t_eval,
+    checkpoint: bool = True,
+    net=None,
+    n: int = 0,
+    d: int = 0,
+):
     """The run on the given accepted steps, differentiable: ``lax.scan`` over the step
     ends ``steps`` ``(S,)`` (held fixed: the gradient is the one of the run on this mesh,
     not of the controller's choice of it), each step a ``jax.checkpoint``.
@@ -390,23 +472,46 @@ def replay(fun, t0, y0, steps, method: str, t_eval_idx, t_eval, checkpoint: bool
     Returns ``(ys, ends, dense)``: the states at the samples ``t_eval`` (each in its step
     ``t_eval_idx``), the states at the step ends ``(S, m)``, and per step
     ``(t0, h, y0, y1, f0, f1, K)`` for the continuous-time minima.
+
+    ``net`` (with ``n`` and ``d``): as for :func:`solve`; the network's state is replayed
+    along the steps (the ring pushed, the breakpoints' deliveries made, ``f`` evaluated
+    afresh where it jumps), so the replayed run is the solved one.
     """
     import jax
     import jax.numpy as jnp
 
+    from .jax_network import breakpoint as net_breakpoint
+    from .jax_network import push as net_push
+    from .jax_network import start as net_start
+
     step_fn = _dp_step if method == "dopri5" else _rk4_step
     starts = jnp.concatenate([jnp.asarray([t0]), steps[:-1]])
+    if net is None:
+        st0 = {}
+
+        def F(t, y, st):
+            return fun(t, y)
+    else:
+        ncfg, arrays = net
+        st0 = net_start(ncfg, arrays, y0, n, d)
+        F = fun
 
     def step(carry, tt):
-        y, f = carry
+        y, f, st = carry
         ta, tb = tt
         h = tb - ta
-        y1, f1, K = step_fn(jnp, fun, ta, y, f, h)
-        return (y1, f1), (y, y1, f, f1, K)
+        y1, f1, K = step_fn(jnp, lambda a, b: F(a, b, st), ta, y, f, h)
+        f_next = f1
+        if net is not None:
+            # the padding's empty steps after the run's are not history
+            st = net_push(ncfg, arrays, st, method, ta, h, y, y1, f, f1, K, h > 0)
+            st, jumped = net_breakpoint(ncfg, arrays, st, tb, y1, n, d)
+            f_next = jax.lax.cond(jumped, lambda: F(tb, y1, st), lambda: f1)
+        return (y1, f_next, st), (y, y1, f, f1, K)
 
     body = jax.checkpoint(step) if checkpoint else step
-    f0 = fun(t0, y0)
-    _, (ya, yb, fa, fb, K) = jax.lax.scan(body, (y0, f0), (starts, steps))
+    f0 = F(t0, y0, st0)
+    _, (ya, yb, fa, fb, K) = jax.lax.scan(body, (y0, f0, st0), (starts, steps))
     idx = jnp.asarray(t_eval_idx)
     te = jnp.asarray(t_eval)
 
