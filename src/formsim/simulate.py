@@ -86,8 +86,8 @@ def simulate(
         ``result.stats["backend"]`` says which ran. ``"jax"``: the differentiable engine
         (:mod:`formsim.backends.jax_engine`, the optional extra ``formsim[jax]``): the
         paper protocol and its rivals, rk4 and dopri5 with their events, still balls and
-        fixed graphs, equal to numba step for step (docs/jax.md); it refuses the rest in
-        one line.
+        fixed graphs, with or without a network (§11.1-11.4), equal to numba step for
+        step (docs/jax.md); it refuses the rest in one line.
     progress
         Called with the simulated time after every accepted step (numpy backend); the
         compiled loop reports from its waiting thread, about 20 times a second after the

@@ -11,12 +11,15 @@ into the driver's :class:`~formsim.integrate.Solution`, with the continuous-time
 differentiates a metric through the run's accepted steps, replayed under ``lax.scan``
 with a checkpoint per step. tests/test_jax_engine.py pins the runs to the numpy and
 numba backends (step for step, 1e-9) and the gradients to central differences of the
-numba backend.
+numba backend. A network (docs/equations.md §11.1-11.4: delays, sampled links, loss,
+noise, the actuator's disturbance) runs from numba's own plan of draws and breakpoints
+(:mod:`.jax_network`; tests/test_jax_network.py).
 
 Refused by :func:`check_supported`, in one line naming the field: saturation and the
-CBF filter, networks, changing worlds (switching or proximity graphs, moving or shaped
+CBF filter, changing worlds (switching or proximity graphs, moving or shaped
 obstacles), user laws and user kernels, ``scipy:`` methods, sparse scenarios. A run
-that ends at an event or fails has no gradient (:func:`check_finished`).
+that ends at an event or fails has no gradient (:func:`check_finished`), nor has the
+control effort of a run with a network (:func:`value_and_grad`).
 
 jax is optional (``pip install 'formsim[jax]'``); :func:`require_jax` names the extra.
 """
@@ -695,7 +698,8 @@ def value_and_grad(scenario, metric: str = "formation_error", wrt=("protocol.a",
     Parameters
     ----------
     scenario : Scenario
-        Supported by :func:`check_supported` (the paper protocol, rk4, still balls).
+        Supported by :func:`check_supported` (the paper protocol or a rival, rk4 or
+        dopri5, still balls, a network or none).
     metric : str
         One of :data:`METRICS`.
     wrt : sequence of str
