@@ -170,6 +170,22 @@ def _initial_step(jnp, fun, t0, y, f, t_end, rtol, atol, order):
     return jnp.where(bad, 0.0, h)
 
 
+def _networked(fun, net, y0, n: int, d: int):
+    """``(F, config, arrays, state)``: the right-hand side as ``F(t, y, state)`` and the
+    network's traced state at the start (:func:`formsim.backends.jax_network.start`);
+    without a network ``F`` ignores the (empty) state."""
+    if net is None:
+
+        def F(t, y, st):
+            return fun(t, y)
+
+        return F, None, None, {}
+    from .jax_network import start
+
+    ncfg, arrays = net
+    return fun, ncfg, arrays, start(ncfg, arrays, y0, n, d)
+
+
 def solve(
     fun, t_eval, y0, cfg: Config, num: dict, n: int, d: int, centers, radius, room: int, net=None
 ):
@@ -206,7 +222,6 @@ def solve(
     from .jax_network import delayed as net_delayed
     from .jax_network import land as net_land
     from .jax_network import push as net_push
-    from .jax_network import start as net_start
 
     method, names = cfg.method, cfg.events
     rtol, atol, dt, max_steps = num["rtol"], num["atol"], num["dt"], num["max_steps"]
@@ -214,16 +229,7 @@ def solve(
     t_eval = jnp.asarray(t_eval)
     t0, t_end = t_eval[0], t_eval[-1]
     y0 = jnp.asarray(y0)
-    if net is None:
-        ncfg = arrays = None
-        st0 = {}
-
-        def F(t, y, st):
-            return fun(t, y)
-    else:
-        ncfg, arrays = net
-        st0 = net_start(ncfg, arrays, y0, n, d)
-        F = fun
+    F, ncfg, arrays, st0 = _networked(fun, net, y0, n, d)
     f0 = F(t0, y0, st0)
     step_fn = _dp_step if adaptive else _rk4_step
     n_k = 7 if adaptive else 4
@@ -482,19 +488,10 @@ def replay(
 
     from .jax_network import breakpoint as net_breakpoint
     from .jax_network import push as net_push
-    from .jax_network import start as net_start
 
     step_fn = _dp_step if method == "dopri5" else _rk4_step
     starts = jnp.concatenate([jnp.asarray([t0]), steps[:-1]])
-    if net is None:
-        st0 = {}
-
-        def F(t, y, st):
-            return fun(t, y)
-    else:
-        ncfg, arrays = net
-        st0 = net_start(ncfg, arrays, y0, n, d)
-        F = fun
+    F, ncfg, arrays, st0 = _networked(fun, net, y0, n, d)
 
     def step(carry, tt):
         y, f, st = carry
