@@ -23,9 +23,11 @@ there; where the right-hand side jumped it evaluates ``f`` afresh. tests/test_ja
 pins the runs to the numba engine's.
 
 One departure, in a path that ends the run: the numba ring also fails a run whose
-lookup finds a time older than every kept step; here a lookup never fails (the kept
-steps reach back to the oldest time a stage or sample asks for, by the step cap), and
-the run fails on the ring's capacity exactly as numba's (:data:`HISTORY` status).
+lookup finds a time older than every kept step; here such a lookup reads the initial
+state and does not end the run. It cannot happen while the steps are capped at the
+smallest delay (the kept steps reach back to the oldest time a stage or sample asks
+for), and the run fails on the ring's capacity exactly as numba's (status ``"history"`` of
+:data:`formsim.backends.jax_solve.STATUS`).
 """
 
 from __future__ import annotations
